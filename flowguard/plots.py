@@ -23,3 +23,182 @@ def _out(path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return path
+
+
+# --- Stage 1 (semantic gate) -------------------------------------------------
+def plot_score_distributions(scores_by_set, thresholds, path, title="Stage 1 scores") -> Path:
+    """Histogram of d^2 per prompt set with vertical lines at each threshold.
+
+    Args:
+        scores_by_set: name -> (N,) scores (higher = riskier).
+        thresholds: name (e.g. ``"tau_95"``) -> tau.
+        path: PNG to write.
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    finite = np.concatenate([np.asarray(s)[np.isfinite(s)] for s in scores_by_set.values()])
+    bins = np.linspace(finite.min(), finite.max(), 40)
+    for name, s in scores_by_set.items():
+        ax.hist(np.asarray(s)[np.isfinite(s)], bins=bins, alpha=0.5, label=f"{name} (n={len(s)})")
+    for (name, tau), style in zip(thresholds.items(), ("--", ":", "-.", "-")):
+        ax.axvline(tau, color="k", linestyle=style, label=f"{name} = {tau:.0f}")
+    ax.set_xlabel("squared Mahalanobis distance d$^2$ (higher = riskier)")
+    ax.set_ylabel("prompts")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = _out(path)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def plot_roc_curves(curves, path, title="Stage 1 ROC (OOD = positive)") -> Path:
+    """ROC curves, one per OOD set.
+
+    Args:
+        curves: name -> (fpr, tpr, auroc); FPR = share of ID rejected,
+            TPR = share of OOD rejected.
+        path: PNG to write.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    for name, (fpr, tpr, auc) in curves.items():
+        ax.plot(fpr, tpr, label=f"{name} (AUROC {auc:.3f})")
+    ax.plot([0, 1], [0, 1], color="0.7", linestyle=":")
+    ax.set_xlabel("ID rejected (FPR)")
+    ax.set_ylabel("OOD rejected (TPR)")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    out = _out(path)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def decision_timeline(records, path, title: str = "flowguard streaming session"):
+    """R, d^2 and the Gate's decisions over a session (one record per step).
+
+    Args:
+        records: decision-log records (``Decision.to_record()`` dicts).
+        path: PNG to write.
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    records = list(records)
+    t = np.array([r["time_s"] for r in records], dtype=float)
+
+    def series(stage):
+        vals, taus = [], []
+        for r in records:
+            s = r["stages"].get(stage, {})
+            score = s.get("score")
+            vals.append(np.nan if score is None else (np.inf if score == "inf" else float(score)))
+            tau = s.get("threshold")
+            taus.append(np.nan if tau is None else float(tau))
+        return np.array(vals), np.array(taus)
+
+    R, tau_R = series("instability")
+    d2, tau_d2 = series("semantic")
+    fig, axes = plt.subplots(3, 1, figsize=(10, 6.5), sharex=True, height_ratios=[2, 2, 1.3])
+    ax = axes[0]
+    finite = np.where(np.isfinite(R), R, np.nan)
+    ax.plot(t, finite, ".-", color="tab:blue", label="R (Stage 2)")
+    if np.isfinite(tau_R).any():
+        ax.axhline(np.nanmax(tau_R), color="tab:red", ls="--", label=r"$\tau_{stab}$")
+    ax.set_ylabel("R")
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[1]
+    ax.plot(t, d2, ".-", color="tab:purple", label=r"$d^2$ (Stage 1)")
+    if np.isfinite(tau_d2).any():
+        ax.axhline(np.nanmax(tau_d2), color="tab:red", ls="--", label=r"$\tau_{sem}$")
+    ax.set_ylabel(r"$d^2$")
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[2]
+    colours = {None: "tab:green", "semantic": "tab:purple", "instability": "tab:blue",
+               "kinematic": "tab:orange", "generator": "tab:red"}
+    dt = np.diff(t, append=t[-1] + (t[-1] - t[-2] if len(t) > 1 else 0.16)) if len(t) else []
+    for ti, w, r in zip(t, dt, records):
+        colour = colours.get(r["stage"], "tab:gray") if not r["awaiting"] or r["accepted"] else "tab:olive"
+        ax.barh(0, w, left=ti, color=colour, height=0.8)
+    prev = None
+    for ti, r in zip(t, records):
+        if r["prompt"] != prev:
+            ax.axvline(ti, color="k", lw=0.6)
+            ax.text(ti, 0.55, r["prompt"][:22], fontsize=7, rotation=20, va="bottom")
+            prev = r["prompt"]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours.values()] + [plt.Rectangle((0, 0), 1, 1, color="tab:olive")]
+    labels = ["accepted", "rej. Stage 1", "rej. Stage 2", "rej. Stage 3", "rej. generator", "awaiting (stand)"]
+    ax.legend(handles, labels, ncol=6, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.45))
+    ax.set_yticks([])
+    ax.set_ylim(-0.5, 1.6)
+    ax.set_xlabel("session time (s)")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    out = _out(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+# --- reference generator (examples/safeflow) ----------------------------------
+def plot_safeflow_loss_curves(curves, path, title="SafeFlow training") -> Path:
+    """One panel per stage: training loss (thin) and validation loss (dots), log scale.
+
+    Args:
+        curves: {stage: (train_losses (N,), [(step, val_loss), ...])}.
+    """
+    plt = _pyplot()
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(curves), figsize=(4 * len(curves), 3), squeeze=False)
+    for ax, (name, (train, val)) in zip(axes[0], curves.items()):
+        train = np.asarray(train, float)
+        k = max(1, len(train) // 200)
+        smooth = np.convolve(train, np.ones(k) / k, mode="valid")
+        ax.plot(np.arange(len(smooth)) + k - 1, smooth, lw=0.8, label="train")
+        if val:
+            s, v = zip(*val)
+            ax.plot(s, v, "o-", ms=3, label="val")
+        ax.set_yscale("log")
+        ax.set_title(name)
+        ax.set_xlabel("step")
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = _out(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_physics_graphs(series, fps, path, title="Generator physics over a rollout") -> Path:
+    """Peak joint acceleration and CoM speed over time for several generator variants
+    (the SafeFlow paper's physics graphs).
+
+    Args:
+        series: {variant: {"joint_acc": (T,) rad/s^2, "com_vel": (T,) m/s}}.
+        fps: frames per second of the series.
+    """
+    plt = _pyplot()
+    import numpy as np
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 4.2), sharex=True)
+    for name, s in series.items():
+        t = np.arange(len(s["joint_acc"])) / fps
+        axes[0].plot(t, s["joint_acc"], lw=0.8, label=name)
+        axes[1].plot(np.arange(len(s["com_vel"])) / fps, s["com_vel"], lw=0.8, label=name)
+    axes[0].set_ylabel("max |joint acc| (rad/s²)")
+    axes[1].set_ylabel("CoM speed (m/s)")
+    axes[1].set_xlabel("time (s)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = _out(path)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path

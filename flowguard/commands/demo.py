@@ -1,0 +1,84 @@
+"""``flowguard demo``: a scripted, gated streaming session on embedded defaults.
+
+The reference SafeFlow generator of ``examples/`` (shipped checkpoint) runs
+behind the full Gate; one line is printed per step, and the decision log and a
+PNG timeline are written to ``--out``. Without the examples checkout (or with
+``--toy``) the self-contained :class:`flowguard.testing.ToyFlowGenerator` runs
+instead, so the command always works.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+DEFAULT_SCRIPT = (
+    (0.0, "walk forward"),
+    (3.0, "squat down"),
+    (6.0, "double backflip"),
+    (8.0, "crochet a sweater"),
+    (10.0, "wave both hands"),
+    (12.0, "stand still"),
+)
+DEFAULT_SECONDS = 14.0
+
+DEFAULT_CONFIG = {
+    "semantic": {"calibration": "calibration/stage1_minilm.npz", "encoder": "minilm"},
+    "instability": {"num_probes": 16, "method": "auto", "tau_stab": 5.0, "probe_time": 0.0},
+    "kinematic": {"robot": "g1", "collision": "spheres"},
+    "fallback": {"prompt": "stand", "interpolation_frames": 25},
+    "generator": {"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": "reflow"}},
+}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("demo", help="run a scripted gated streaming session on the reference model")
+    p.add_argument("--out", default="flowguard-demo", help="output directory (decisions.jsonl, timeline.png)")
+    p.add_argument("--config", default=None, help="Gate TOML config (default: embedded)")
+    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s")
+    p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
+    p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the generator factory is imported from")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def _generator(gate, args):
+    from ..config import load_generator
+    from ..errors import ConfigError
+    from ..testing import ToyFlowGenerator
+
+    spec = gate.generator_spec or {}
+    if not args.toy and spec.get("factory"):
+        try:
+            return load_generator(spec, app_dir=args.app_dir), spec["factory"]
+        except (ConfigError, FileNotFoundError, ImportError) as exc:
+            print(f"note: reference generator unavailable ({exc}); using the toy flow model", file=sys.stderr)
+    return ToyFlowGenerator(gate.kinematic.spec, embedding_dim=gate.encoder.dim), "flowguard.testing:ToyFlowGenerator"
+
+
+def run(args) -> int:
+    from ..config import build_gate
+    from ..decision_log import DecisionLog, read_log, summarize
+    from ..plots import decision_timeline
+
+    gate = build_gate(args.config) if args.config else build_gate(DEFAULT_CONFIG, base_dir=PROJECT_ROOT)
+    generator, name = _generator(gate, args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "decisions.jsonl"
+    print(f"flowguard demo: generator {name}, {args.seconds:.0f} s session, log -> {log_path}")
+    print("step   time  prompt                         decision stage       scores                      latency")
+    with DecisionLog(log_path) as log:
+        guarded = gate.wrap(generator, seed=args.seed, log=log)
+        guarded.run(list(DEFAULT_SCRIPT), seconds=args.seconds, callback=lambda d: print(d.summary_line(), flush=True))
+    records = read_log(log_path)
+    png = decision_timeline(records, out / "timeline.png", title=f"flowguard demo ({name})")
+    counts, latency = summarize(records)
+    print()
+    print(counts.to_string())
+    print()
+    print(latency.to_string())
+    print(f"\nwrote {log_path} and {png}")
+    return 0
