@@ -107,7 +107,8 @@ def load_config(config, base_dir: Optional[os.PathLike] = None) -> dict:
     """
     if isinstance(config, Mapping):
         raw = dict(config)
-        base = Path(base_dir) if base_dir is not None else Path.cwd()
+        given_base = raw.pop("_base_dir", None)  # an already-loaded config passes through
+        base = Path(base_dir or given_base or Path.cwd())
     else:
         path = Path(config)
         try:

@@ -64,6 +64,7 @@ class ToyFlowGenerator:
         self.fault = fault
         self.slow_s = float(slow_s)
         self.calls = 0
+        self._integrating = False
         self._P = rng.standard_normal((self.latent_dim, self.embedding_dim)) / np.sqrt(self.embedding_dim)
         self._W = rng.standard_normal((self.latent_dim, self.latent_dim)) / np.sqrt(self.latent_dim)
         q_min, q_max = np.asarray(spec.q_min), np.asarray(spec.q_max)
@@ -78,7 +79,8 @@ class ToyFlowGenerator:
 
     def velocity(self, z, u, cond):
         """v(z, u | c) for z (B, latent_dim); ``cond`` is (B, latent_dim) targets m(c)."""
-        if self.fault == "velocity_raise":
+        if self.fault == "velocity_raise" and not self._integrating:
+            # Only calls from outside the generator's own ODE step (Stage 2's probes) fail.
             raise RuntimeError("injected fault: velocity field raised")
         z = np.asarray(z, dtype=np.float64)
         v = (np.asarray(cond) - z) + self.instability * np.tanh(z @ self._W.T)
@@ -107,7 +109,11 @@ class ToyFlowGenerator:
         z = rng.standard_normal((1, self.latent_dim))
         for k in range(self.nfe):
             u = k / self.nfe
-            v = self.velocity(z, u, cond)
+            self._integrating = True
+            try:
+                v = ToyFlowGenerator.velocity(self, z, u, cond)
+            finally:
+                self._integrating = False
             if probe is not None and self.fault != "no_probe":
                 probe(self.velocity, z, u, cond, v=v)
             z = z + v / self.nfe

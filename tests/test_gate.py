@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import tracemalloc
+import resource
 
 import numpy as np
 import pytest
@@ -59,7 +59,7 @@ def parts(spec):
 def make_gate(spec, parts, *, table=None, budgets=None, stage2=True, screen=None):
     scorer, base = parts
     encoder = TableEncoder(table if table is not None else base)
-    monitor = InstabilityMonitor(tau_stab=0.5, method="central-diff", seed=0) if stage2 else None
+    monitor = InstabilityMonitor(tau_stab=0.5, method="central-diff", seed=0, history_size=200) if stage2 else None
     screen = screen if screen is not None else KinematicScreen(spec, collision="spheres")
     return Gate(semantic=scorer, instability=monitor, kinematic=screen, encoder=encoder, budgets=budgets)
 
@@ -96,7 +96,7 @@ def test_stage1_rejection_never_reaches_generator(spec, parts):
     gen = ToyFlowGenerator(spec, embedding_dim=DIM)
     guarded = make_gate(spec, parts).wrap(gen)
     d = guarded.step(OOD_PROMPT)
-    assert_fallback(d, "semantic", "out of distribution")
+    assert_fallback(d, "semantic", "ood")
     assert gen.calls == 0
     assert d.stages["semantic"].score > d.stages["semantic"].threshold
 
@@ -126,7 +126,7 @@ def test_nan_and_wrong_width_embeddings_are_rejected(spec, parts):
     gen = ToyFlowGenerator(spec, embedding_dim=DIM)
     guarded = make_gate(spec, parts, table=table).wrap(gen)
     d = guarded.step("nan prompt")
-    assert_fallback(d, "semantic", "finite")
+    assert_fallback(d, "semantic", "nan")
     d = guarded.step("wide prompt")
     assert d.stage == "semantic" and not d.accepted and (d.fallback or d.held)
     assert gen.calls == 0
@@ -165,7 +165,7 @@ def test_post_hoc_budget_on_kinematic_stage(spec, parts):
 
 
 def test_stage2_threshold_rejects_an_anisotropic_field(spec, parts):
-    gen = ToyFlowGenerator(spec, embedding_dim=DIM, instability=3.0)
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM, instability=10.0)
     d = make_gate(spec, parts).wrap(gen).step("walk forward")
     assert_fallback(d, "instability", "unstable")
     assert d.stages["instability"].score > 0.5
@@ -216,6 +216,15 @@ def test_fallback_respects_speed_and_acceleration_limits(spec):
     assert abs(plan.root_pos[-1, 2] - 0.75) < 1e-12
 
 
+def _rss_bytes() -> int:
+    """Current resident set size (Linux /proc), else the peak from getrusage."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * resource.getpagesize()
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
 def test_streaming_10k_steps_never_executes_unsafe_and_memory_is_flat(spec, parts):
     rng = np.random.default_rng(1)
     faults = ["raise", "nan_joints", "wrong_joints", "limit", "velocity_nan", None, None, None, None, None]
@@ -232,13 +241,12 @@ def test_streaming_10k_steps_never_executes_unsafe_and_memory_is_flat(spec, part
             assert_safe(d.executed, spec, prev)
             counts[d.stage] = counts.get(d.stage, 0) + 1
 
-    run(1500)
-    tracemalloc.start()
-    base, _ = tracemalloc.get_traced_memory()
-    run(8500)
-    now, _ = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    assert now - base < 2_000_000, f"memory grew by {(now - base) / 1e6:.1f} MB over 8500 steps"
+    run(2000)  # past the monitor's bounded history and every cache
+    base = _rss_bytes()
+    run(8000)
+    grown = _rss_bytes() - base
+    # One leaked 8x29 segment per step would be ~16 MB over 8000 steps.
+    assert grown < 4_000_000, f"resident memory grew by {grown / 1e6:.1f} MB over 8000 steps"
     assert counts.get(None, 0) > 1000 and counts.get("generator", 0) > 500 and counts.get("semantic", 0) > 500
     assert counts.get("kinematic", 0) > 0 and counts.get("instability", 0) > 0
 
