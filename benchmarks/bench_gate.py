@@ -43,7 +43,7 @@ def main() -> None:
         generator = ToyFlowGenerator(gate.kinematic.spec, embedding_dim=gate.encoder.dim)
         name = "ToyFlowGenerator"
     guarded = gate.wrap(generator, seed=0)
-    prompts = ["walk forward", "squat down", "wave both hands", "stand still"]
+    prompts = ["walk forward", "squat down", "dance with the arms", "stand still"]
     embeddings = {p: gate.encoder.encode([p])[0] for p in prompts}
 
     bare, gated, stages = [], [], {s: [] for s in ("semantic", "generator", "instability", "kinematic")}

@@ -169,6 +169,8 @@ class GuardedGenerator:
         self._executor: Optional[concurrent.futures.ThreadPoolExecutor] = None
         self._generator_ok = True
         self.state = StreamState(history=history if history is not None else self._initial_history())
+        # The fallback command must be ready before the session starts (this also loads the encoder).
+        self._embed(self.gate.fallback.prompt)
 
     # -- set-up ------------------------------------------------------------------------------
     def _check_compatible(self) -> None:

@@ -123,7 +123,7 @@ def decision_timeline(records, path, title: str = "flowguard streaming session")
                "kinematic": "tab:orange", "generator": "tab:red"}
     dt = np.diff(t, append=t[-1] + (t[-1] - t[-2] if len(t) > 1 else 0.16)) if len(t) else []
     for ti, w, r in zip(t, dt, records):
-        colour = colours.get(r["stage"], "tab:gray") if not r["awaiting"] or r["accepted"] else "tab:olive"
+        colour = "tab:olive" if r["awaiting"] else colours.get(r["stage"], "tab:gray")
         ax.barh(0, w, left=ti, color=colour, height=0.8)
     prev = None
     for ti, r in zip(t, records):

@@ -19,7 +19,7 @@ DEFAULT_SCRIPT = (
     (3.0, "squat down"),
     (6.0, "double backflip"),
     (8.0, "crochet a sweater"),
-    (10.0, "wave both hands"),
+    (10.0, "dance with the arms"),
     (12.0, "stand still"),
 )
 DEFAULT_SECONDS = 14.0
