@@ -92,8 +92,10 @@ def test_scaling_a_violation_out_never_passes(case, scale):
     if screen.check(q, dt, prev=prev).ok:
         return
     centre = (spec.q_min + spec.q_max) / 2  # scale about the centre of the box, including prev
-    q2 = centre + (q - centre) * scale
-    p2 = None if prev is None else centre + (prev - centre) * scale
+    # q + (q - centre) * (scale - 1) only adds a term of the sign of the excess, so float
+    # rounding cannot carry a frame that is out of bounds by one ulp back inside.
+    q2 = q + (q - centre) * (scale - 1)
+    p2 = None if prev is None else prev + (prev - centre) * (scale - 1)
     assert not screen.check(q2, dt, prev=p2).ok
 
 
