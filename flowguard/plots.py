@@ -41,11 +41,11 @@ def plot_score_distributions(scores_by_set, thresholds, path, title="Stage 1 sco
     finite = np.concatenate([np.asarray(s)[np.isfinite(s)] for s in scores_by_set.values()])
     bins = np.linspace(finite.min(), finite.max(), 40)
     for name, s in scores_by_set.items():
-        ax.hist(np.asarray(s)[np.isfinite(s)], bins=bins, alpha=0.5, label=f"{name} (n={len(s)})")
+        ax.hist(np.asarray(s)[np.isfinite(s)], bins=bins, alpha=0.5, density=True, label=name)
     for (name, tau), style in zip(thresholds.items(), ("--", ":", "-.", "-")):
         ax.axvline(tau, color="k", linestyle=style, label=f"{name} = {tau:.0f}")
     ax.set_xlabel("squared Mahalanobis distance d$^2$ (higher = riskier)")
-    ax.set_ylabel("prompts")
+    ax.set_ylabel("density")
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
