@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import time
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterable, Mapping, Optional, Sequence, Union
@@ -157,9 +158,14 @@ class GuardedGenerator:
             when it has one, else the nominal pose held for two frames.
         seed: base seed; step ``k`` samples with ``seed + k`` (reproducible).
         log: an optional :class:`~flowguard.decision_log.DecisionLog`.
+        warm_up: run one discarded generation with the fallback command at
+            construction, so that lazy initialisation (model kernels, Stage 2's
+            ``method="auto"`` calibration) does not land inside the first
+            real-time step.
     """
 
-    def __init__(self, gate: Gate, generator, *, history: Optional[Segment] = None, seed: int = 0, log=None):
+    def __init__(self, gate: Gate, generator, *, history: Optional[Segment] = None, seed: int = 0, log=None,
+                 warm_up: bool = True):
         self.gate = gate
         self.generator = generator
         self.seed = int(seed)
@@ -171,6 +177,8 @@ class GuardedGenerator:
         self.state = StreamState(history=history if history is not None else self._initial_history())
         # The fallback command must be ready before the session starts (this also loads the encoder).
         self._embed(self.gate.fallback.prompt)
+        if warm_up:
+            self.warm_up()
 
     # -- set-up ------------------------------------------------------------------------------
     def _check_compatible(self) -> None:
@@ -198,6 +206,26 @@ class GuardedGenerator:
             fb = self.gate.fallback
             history = Segment.hold(fb.nominal_q, [0.0, 0.0, fb.nominal_root_height], [1.0, 0.0, 0.0, 0.0], 2, float(self.generator.fps))
         return history
+
+    def warm_up(self) -> None:
+        """One discarded generation (fallback command, starting history), probed by Stage 2.
+
+        Nothing is executed or logged and the session state is unchanged. A
+        failure here is only a warning: every real step is still gated.
+        """
+        monitor = self.gate.instability
+        history = self.state.history.tail(int(self.generator.history_frames))
+        try:
+            if monitor is not None:
+                monitor.begin_step()
+            self.generator.sample(history, self._embed(self.gate.fallback.prompt), probe=monitor, seed=self.seed)
+            if monitor is not None:
+                monitor.end_step()
+        except Exception as exc:  # the real steps will reject whatever broke here
+            warnings.warn(f"flowguard: generator warm-up failed ({_describe(exc)})", RuntimeWarning, stacklevel=2)
+        finally:
+            if monitor is not None:
+                monitor.reset()
 
     def reset(self, history: Optional[Segment] = None) -> None:
         """Start a new session (and trust a generator that overran again)."""

@@ -95,9 +95,10 @@ def test_accepted_step_runs_every_stage(spec, parts):
 def test_stage1_rejection_never_reaches_generator(spec, parts):
     gen = ToyFlowGenerator(spec, embedding_dim=DIM)
     guarded = make_gate(spec, parts).wrap(gen)
+    warm = gen.calls  # the discarded warm-up generation at wrap time
     d = guarded.step(OOD_PROMPT)
     assert_fallback(d, "semantic", "ood")
-    assert gen.calls == 0
+    assert gen.calls == warm
     assert d.stages["semantic"].score > d.stages["semantic"].threshold
 
 
@@ -125,11 +126,12 @@ def test_nan_and_wrong_width_embeddings_are_rejected(spec, parts):
     table = dict(base, **{"wide prompt": np.zeros(DIM + 3, np.float32)})
     gen = ToyFlowGenerator(spec, embedding_dim=DIM)
     guarded = make_gate(spec, parts, table=table).wrap(gen)
+    warm = gen.calls
     d = guarded.step("nan prompt")
     assert_fallback(d, "semantic", "nan")
     d = guarded.step("wide prompt")
     assert d.stage == "semantic" and not d.accepted and (d.fallback or d.held)
-    assert gen.calls == 0
+    assert gen.calls == warm
 
 
 def test_joint_limit_violation_by_1e_3_rad(spec, parts):
@@ -174,11 +176,12 @@ def test_stage2_threshold_rejects_an_anisotropic_field(spec, parts):
 def test_awaits_new_command_after_rejection(spec, parts):
     gen = ToyFlowGenerator(spec, embedding_dim=DIM)
     guarded = make_gate(spec, parts).wrap(gen)
+    warm = gen.calls
     first = guarded.step(OOD_PROMPT)
     assert first.fallback and guarded.state.awaiting == OOD_PROMPT
     again = guarded.step(OOD_PROMPT)  # same command: the Gate runs "stand" instead
     assert again.awaiting and again.command == "stand" and again.prompt == OOD_PROMPT
-    assert again.accepted and gen.calls == 1
+    assert again.accepted and gen.calls == warm + 1
     new = guarded.step("wave")
     assert new.accepted and not new.awaiting and guarded.state.awaiting is None
 
@@ -331,3 +334,14 @@ def test_decision_log_and_replay(tmp_path, spec, parts, capsys):
     assert "rejected by semantic" in capsys.readouterr().out
     (tmp_path / "broken.jsonl").write_text("{not json\n")
     assert main(["replay", str(tmp_path / "broken.jsonl")]) == 2
+
+
+def test_warm_up_generates_once_and_leaves_no_trace(spec, parts):
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM)
+    gate = make_gate(spec, parts)
+    guarded = gate.wrap(gen)
+    assert gen.calls == 1 and len(gate.instability.history) == 0
+    assert guarded.state.step == 0 and guarded.state.time_s == 0.0
+    gen2 = ToyFlowGenerator(spec, embedding_dim=DIM)
+    make_gate(spec, parts).wrap(gen2, warm_up=False)
+    assert gen2.calls == 0
