@@ -40,7 +40,7 @@ def add_parser(sub) -> None:
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s")
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
     p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the generator factory is imported from")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="base seed (default: the config's [generator] seed)")
     p.set_defaults(func=run)
 
 
@@ -71,7 +71,8 @@ def run(args) -> int:
     print(f"flowguard demo: generator {name}, {args.seconds:.0f} s session, log -> {log_path}")
     print("step   time  prompt                         decision stage       scores                      latency")
     with DecisionLog(log_path) as log:
-        guarded = gate.wrap(generator, seed=args.seed, log=log)
+        seed = args.seed if args.seed is not None else int((gate.generator_spec or {}).get("seed") or 0)
+        guarded = gate.wrap(generator, seed=seed, log=log)
         guarded.run(list(DEFAULT_SCRIPT), seconds=args.seconds, callback=lambda d: print(d.summary_line(), flush=True))
     records = read_log(log_path)
     png = decision_timeline(records, out / "timeline.png", title=f"flowguard demo ({name})")
