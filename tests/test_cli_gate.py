@@ -9,7 +9,7 @@ from flowguard.cli import main
 
 def test_demo_writes_log_and_timeline_and_replays(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--toy", "--seconds", "8.5", "--out", str(out)]) == 0
+    assert main(["demo", "--toy", "--seconds", "10.5", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     records = [json.loads(line) for line in (out / "decisions.jsonl").read_text().splitlines()]
     assert (out / "timeline.png").stat().st_size > 10_000
