@@ -1,0 +1,1 @@
+"""Reference implementations that use flowguard (never imported by flowguard itself)."""

@@ -1,0 +1,175 @@
+"""The G1 clips of ``../shared/motions``: loading, 50 fps resampling, ground alignment,
+prompts, stand windows and the (2, 8) training windows."""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from flowguard.errors import InputValidationError
+
+FPS = 50.0
+T_HIST, T_FUT = 2, 8
+STAND_PROMPTS = ("stand", "stand still", "stand up straight")
+SOLE_BELOW_ANKLE = 0.035  # m: ankle-roll origin above the floor when the foot is flat
+VAL_CLIPS = (  # one clip per action with >= 3 clips
+    "asap_jump_degree_level3", "asap_jump_forward_level3", "asap_kick_level2",
+    "asap_side_jump_level2", "asap_single_foot_balance_level2", "asap_squat_level2",
+    "asap_step_forward_back_level2", "asap_step_forward_forward_level2", "asap_walk_level2",
+    "asap_shoot_level2",
+)
+
+
+def default_motions_dir() -> Path:
+    """``$FLOWGUARD_MOTIONS`` or ``<repo>/../shared/motions``."""
+    env = os.environ.get("FLOWGUARD_MOTIONS")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2].parent / "shared" / "motions"
+
+
+@dataclass
+class Clip:
+    name: str
+    joint_pos: np.ndarray   # (T, 29) rad
+    root_pos: np.ndarray    # (T, 3) m, ground-aligned
+    root_quat: np.ndarray   # (T, 4) wxyz
+    prompts: list
+    action: str
+
+
+def _slerp(q0, q1, w):
+    dot = np.sum(q0 * q1, -1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1, 1))
+    s = np.sin(theta)
+    small = s < 1e-6
+    a = np.where(small, 1 - w, np.sin((1 - w) * theta) / np.where(small, 1, s))
+    b = np.where(small, w, np.sin(w * theta) / np.where(small, 1, s))
+    q = a * q0 + b * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def resample(joint_pos, root_pos, root_quat, fps: float, target: float = FPS):
+    """Linear (joints, position) and slerp (orientation) resampling to ``target`` fps."""
+    T = len(joint_pos)
+    n = int(np.floor((T - 1) / fps * target)) + 1
+    t = np.arange(n) / target * fps
+    i0 = np.clip(np.floor(t).astype(int), 0, T - 1)
+    i1 = np.clip(i0 + 1, 0, T - 1)
+    w = (t - i0)[:, None]
+    jp = (1 - w) * joint_pos[i0] + w * joint_pos[i1]
+    rp = (1 - w) * root_pos[i0] + w * root_pos[i1]
+    return jp, rp, _slerp(root_quat[i0], root_quat[i1], w)
+
+
+def read_labels(folder: Path) -> dict:
+    """clip -> (action, [prompts]) from ``labels.tsv``."""
+    out: dict = {}
+    with open(Path(folder) / "labels.tsv", newline="") as fh:
+        for row in csv.DictReader(fh, delimiter="\t"):
+            a, ps = out.setdefault(row["clip"], (row["action"], []))
+            ps.append(row["prompt"])
+    return out
+
+
+def load_clips(folder: Optional[Path] = None, kin=None) -> list:
+    """All labelled clips of ``folder``, at 50 fps, ground-aligned."""
+    from .fk import G1Kinematics, quat_wxyz_to_matrix
+    import torch
+
+    folder = Path(folder or default_motions_dir())
+    if not (folder / "labels.tsv").exists():
+        raise InputValidationError(f"no labels.tsv in {folder}: pass --motions DIR in the shared/motions layout")
+    kin = kin or G1Kinematics()
+    clips = []
+    for name, (action, prompts) in sorted(read_labels(folder).items()):
+        d = np.load(folder / f"{name}.npz", allow_pickle=False)
+        jp, rp, rq = resample(d["joint_pos"].astype(float), d["root_pos"].astype(float),
+                              d["root_quat_wxyz"].astype(float), float(d["fps"]))
+        jp[:, ~d["joint_mask"].astype(bool)] = 0.0
+        with torch.no_grad():
+            _, p = kin(torch.tensor(jp, dtype=torch.float32), torch.tensor(rp, dtype=torch.float32),
+                       quat_wxyz_to_matrix(torch.tensor(rq, dtype=torch.float32)))
+        feet = p[:, [kin.link_index["left_ankle_roll_link"], kin.link_index["right_ankle_roll_link"]], 2]
+        # the lowest foot over the clip's quiet-ish frames touches the floor (2nd percentile
+        # of the per-frame lowest ankle, robust to the few frames that dip below)
+        low = float(np.percentile(feet.min(1).values.numpy(), 2))
+        rp = rp.copy()
+        rp[:, 2] += SOLE_BELOW_ANKLE - low
+        clips.append(Clip(name, jp, rp, rq, list(prompts), action))
+    return clips
+
+
+def quiet_frames(clip: Clip, lin: float = 0.08, ang: float = 0.25) -> np.ndarray:
+    """(T,) True where pelvis speed < ``lin`` m/s and mean joint speed < ``ang`` rad/s."""
+    v = np.linalg.norm(np.diff(clip.root_pos, axis=0), axis=-1) * FPS
+    w = np.abs(np.diff(clip.joint_pos, axis=0)).mean(-1) * FPS
+    q = np.r_[False, (v < lin) & (w < ang)]
+    q[0] = q[1] if len(q) > 1 else False
+    return q
+
+
+def _edge_runs(mask: np.ndarray) -> np.ndarray:
+    """Only the quiet run touching the start and the one touching the end of a clip."""
+    out = np.zeros_like(mask)
+    i = 0
+    while i < len(mask) and mask[i]:
+        out[i] = True
+        i += 1
+    i = len(mask) - 1
+    while i >= 0 and mask[i]:
+        out[i] = True
+        i -= 1
+    return out
+
+
+@dataclass
+class Windows:
+    """Training tuples: ``feat`` (N, 10, 56) unnormalised, ``prompt_ids`` (N, K) indices into
+    ``prompts`` (-1 padded), ``clip_ids`` (N,), ``stand`` (N,) bool."""
+
+    feat: np.ndarray
+    prompt_ids: np.ndarray
+    clip_ids: np.ndarray
+    stand: np.ndarray
+    prompts: list
+
+
+def make_windows(clips: list, kin, stride: int = 1) -> Windows:
+    """Sliding (2 + 8)-frame windows of every clip; quiet windows at clip ends get stand prompts."""
+    from .features import INCREMENTAL, encode, foot_contacts
+
+    prompts = list(STAND_PROMPTS)
+    index = {p: i for i, p in enumerate(prompts)}
+    feats, pids, cids, stands = [], [], [], []
+    L = T_HIST + T_FUT
+    for ci, c in enumerate(clips):
+        con = foot_contacts(kin, c.joint_pos, c.root_pos, c.root_quat, FPS)
+        f = encode(c.joint_pos, c.root_pos, c.root_quat, con)
+        quiet = _edge_runs(quiet_frames(c))
+        ids = []
+        for p in c.prompts:
+            if p not in index:
+                index[p] = len(prompts)
+                prompts.append(p)
+            ids.append(index[p])
+        for s in range(0, len(f) - L + 1, stride):
+            w = f[s:s + L].copy()
+            w[0, INCREMENTAL] = w[1, INCREMENTAL]  # what inference sees for the first history frame
+            st = bool(quiet[s:s + L].all())
+            feats.append(w)
+            pids.append([0, 1, 2] if st else ids)
+            cids.append(ci)
+            stands.append(st)
+    K = max(len(p) for p in pids)
+    pid = np.full((len(pids), K), -1, np.int64)
+    for i, p in enumerate(pids):
+        pid[i, :len(p)] = p
+    return Windows(np.stack(feats), pid, np.array(cids), np.array(stands), prompts)

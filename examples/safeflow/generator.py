@@ -1,0 +1,199 @@
+"""SafeFlowGenerator: the trained model behind flowguard's MotionGenerator protocol."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from flowguard.errors import GeneratorError, InputValidationError
+from flowguard.protocols import Segment
+
+from .data import FPS, T_FUT, T_HIST
+from .features import decode, euler_zyx_to_quat, history_features, quat_to_euler_zyx
+from .fk import G1Kinematics
+from .flow import VelocityField, guided_cfg_velocity
+from .guidance import GuidanceConfig, PhysicsCost, guidance_term, joint_limits
+from .vae import MotionVAE
+
+VARIANTS = {
+    # name: (network, NFE, CFG start, CFG end, physics guidance)
+    "flow": ("flow", 10, 5.0, 3.0, False),
+    "guided": ("flow", 10, 5.0, 3.0, True),
+    "reflow": ("reflow", 1, 1.0, 1.0, False),
+}
+
+
+class SafeFlowModel(nn.Module):
+    """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
+
+    def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4):
+        super().__init__()
+        self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
+                           heads=heads, n_tokens=n_tokens)
+        self.vae = MotionVAE(latent_dim, hidden)
+        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads)
+        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads)
+        for name, shape in (("feat_mean", 56), ("feat_std", 56), ("z_mean", latent_dim), ("z_std", latent_dim)):
+            self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
+
+    def decode_latent(self, hist_n: torch.Tensor, zn: torch.Tensor) -> torch.Tensor:
+        """Normalised latent (B, D) -> normalised future features (B, 8, 56)."""
+        return self.vae.decode(hist_n, zn * self.z_std + self.z_mean)
+
+
+class _LatentDecoder:
+    """Adapter so guidance sees one decoder taking the normalised latent."""
+
+    def __init__(self, model: SafeFlowModel):
+        self.model = model
+
+    def decode(self, hist, zn):
+        return self.model.decode_latent(hist, zn)
+
+
+def integrate(model: SafeFlowModel, net: nn.Module, z0, cond, nfe, guidance=None, probe=None, velocity_fn=None):
+    """Euler integration u: 0 -> 1 of dz/du = v (minus the clamped physics term when guided).
+
+    Args:
+        guidance: ``(PhysicsCost, GuidanceConfig)`` or None.
+        probe: ProbeHook called once per step with the unguided velocity.
+    """
+    z = z0
+    dt = 1.0 / nfe
+    for k in range(nfe):
+        u = k * dt
+        with torch.no_grad():
+            v = guided_cfg_velocity(net, z, u, cond["hist"], cond["text"], cond["cfg"][:, 0], cond["cfg"][:, 1])
+        if probe is not None:
+            probe(velocity_fn, z, u, cond, v=v)
+        step = v
+        if guidance is not None:
+            cost, gcfg = guidance
+            step = v - guidance_term(cost, _LatentDecoder(model), z, u, cond, model.feat_mean, model.feat_std, gcfg, v)
+        z = z + dt * step
+    return z
+
+
+class SafeFlowGenerator:
+    """Streaming text-to-motion generator for the G1 (implements flowguard's MotionGenerator).
+
+    Each :meth:`sample` turns the last two executed frames and a (384,) MiniLM embedding into
+    the next 8 frames (0.16 s at 50 fps), in the world frame continuing the history.
+
+    Args:
+        model: a loaded :class:`SafeFlowModel`.
+        variant: ``"flow"`` (NFE 10, CFG 5 -> 3), ``"guided"`` (the same plus physics guidance)
+            or ``"reflow"`` (the distilled guided teacher, NFE 1, no CFG).
+        num_threads: torch intra-op threads (set once here; None leaves torch's setting).
+        guidance: weights of the physics cost (used by ``"guided"``).
+    """
+
+    history_frames = T_HIST
+    future_frames = T_FUT
+    fps = FPS
+    embedding_dim = 384
+    encoder_name = "all-MiniLM-L6-v2"
+
+    def __init__(self, model: SafeFlowModel, variant: str = "reflow", num_threads: Optional[int] = 1,
+                 guidance: GuidanceConfig = GuidanceConfig(), nfe: Optional[int] = None):
+        if variant not in VARIANTS:
+            raise InputValidationError(f"variant must be one of {sorted(VARIANTS)}; got {variant!r}")
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        self.model = model.eval()
+        self.variant = variant
+        net, n, c0, c1, guided = VARIANTS[variant]
+        self.net = getattr(model, net)
+        self.nfe = int(nfe or n)
+        self.cfg = (c0, c1)
+        self.kin = G1Kinematics()
+        self.joint_names = tuple(self.kin.joint_names)
+        self.cost = PhysicsCost(self.kin, guidance)
+        self.guidance = (self.cost, guidance) if guided else None
+        self.q_min, self.q_max = joint_limits(self.kin)
+
+    # -- protocol -------------------------------------------------------------------------
+    def velocity(self, z: torch.Tensor, u, cond: dict) -> torch.Tensor:
+        """Unguided (CFG-combined) velocity v(z, u | cond), (B, 64); differentiable in z.
+
+        Args:
+            z: (B, 64) normalised latent (any float dtype; computed in float32, returned in z's).
+            u: ODE time, float or (B,) tensor.
+            cond: the dict :meth:`make_cond` builds; every entry has leading dim B (or 1,
+                expand it to B for a batch of probes).
+        """
+        z32 = z.to(torch.float32)
+        B = z32.shape[0]
+        if cond["hist"].shape[0] == 1 and B > 1:  # a (1, ...) condition broadcasts over probes
+            cond = {k: t.expand(B, *t.shape[1:]) for k, t in cond.items()}
+        if isinstance(u, torch.Tensor):
+            u = u.to(torch.float32)
+        v = guided_cfg_velocity(self.net, z32, u, cond["hist"], cond["text"], cond["cfg"][:, 0], cond["cfg"][:, 1])
+        return v.to(z.dtype)
+
+    def make_cond(self, history: Segment, embedding: np.ndarray) -> dict:
+        """The condition of one sample (batch of 1): history features, text, CFG, executed frames."""
+        self._check(history, embedding)
+        h = history.tail(T_HIST)
+        f = history_features(self.kin, h.joint_pos, h.root_pos, h.root_quat_wxyz, self.fps)
+        hist_n = (torch.from_numpy(f) - self.model.feat_mean) / self.model.feat_std
+        rpy = quat_to_euler_zyx(h.root_quat_wxyz)
+        return {
+            "hist": hist_n[None].float(),
+            "text": torch.as_tensor(embedding, dtype=torch.float32)[None],
+            "cfg": torch.tensor([self.cfg], dtype=torch.float32),
+            "hist_q": torch.tensor(np.array(h.joint_pos), dtype=torch.float32)[None],
+            "hist_root": torch.tensor(np.array(h.root_pos), dtype=torch.float32)[None],
+            "hist_rpy": torch.as_tensor(rpy, dtype=torch.float32)[None],
+        }
+
+    def sample(self, history: Segment, embedding: np.ndarray, *, probe=None, seed: Optional[int] = None) -> Segment:
+        """The next 8 frames after ``history`` (see the class docstring)."""
+        cond = self.make_cond(history, embedding)
+        gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
+        z0 = torch.randn(1, self.model.config["latent_dim"], generator=gen)
+        z = integrate(self.model, self.net, z0, cond, self.nfe, self.guidance, probe, self.velocity)
+        with torch.no_grad():
+            fut = self.model.decode_latent(cond["hist"], z) * self.model.feat_std + self.model.feat_mean
+            q, root, rpy = decode(fut, cond["hist_rpy"][:, -1, 2], cond["hist_root"][:, -1, :2])
+        seg = Segment(q[0].double().numpy(), root[0].double().numpy(),
+                      euler_zyx_to_quat(rpy[0].double().numpy()), self.fps,
+                      {"variant": self.variant, "nfe": self.nfe})
+        if not seg.is_finite():
+            raise GeneratorError("SafeFlow produced non-finite frames; check the history and embedding")
+        return seg
+
+    def initial_history(self, root_height: Optional[float] = None) -> Segment:
+        """Two frames of the nominal standing pose (``RobotSpec.g1()``: knees bent, root at 0.757 m)."""
+        try:
+            from flowguard.robot import RobotSpec
+
+            spec = RobotSpec.g1()
+            idx = [list(spec.joint_names).index(n) for n in self.joint_names]
+            q = np.asarray(spec.nominal_q, float)[idx]
+            h = float(spec.nominal_root_pos[2])
+        except Exception:  # limits data unavailable: the same pose written out
+            q = np.zeros(29)
+            for side in ("left", "right"):
+                for j, a in (("hip_pitch", -0.312), ("knee", 0.669), ("ankle_pitch", -0.363)):
+                    q[list(self.joint_names).index(f"{side}_{j}_joint")] = a
+            h = 0.757
+        h = h if root_height is None else float(root_height)
+        return Segment.hold(q, np.array([0.0, 0.0, h]), np.array([1.0, 0, 0, 0]), T_HIST, self.fps)
+
+    # -- helpers --------------------------------------------------------------------------
+    def _check(self, history: Segment, embedding) -> None:
+        if not isinstance(history, Segment):
+            raise InputValidationError(f"history must be a flowguard Segment; got {type(history).__name__}")
+        if history.num_frames < T_HIST or history.num_joints != 29:
+            raise InputValidationError(
+                f"history must have >= {T_HIST} frames of 29 joints; got {history.joint_pos.shape}")
+        if not history.is_finite():
+            raise InputValidationError("history contains NaN or inf")
+        e = np.asarray(embedding)
+        if e.shape != (self.embedding_dim,) or not np.isfinite(e).all():
+            raise InputValidationError(
+                f"embedding must be a finite ({self.embedding_dim},) vector; got shape {e.shape}")

@@ -1,0 +1,154 @@
+"""Physics cost C of a decoded segment and the guided velocity of the paper (eq. guided_velocity).
+
+C = lam_lim C_lim + lam_col C_col + lam_sm C_sm + lam_stab C_stab with
+ReLU-squared joint-limit and sphere self-collision barriers, joint smoothness
+sum ||dq||^2 + beta_q ||d2q||^2 and CoM stability sum ||dc||^2 + beta_c ||d2c||^2.
+
+Adaptation (documented): time derivatives are per-frame finite differences (rad/frame,
+m/frame at 50 fps), not per-second ones; per-second units would multiply the acceleration
+terms by 2500 relative to the velocity terms and make beta meaningless. The two history
+frames are prepended so the differences at the segment start are against executed frames.
+
+Two further adaptations, both measured on the validation prompts (benchmarks/bench_generator.py):
+the per-element clamp of alpha(u) grad is 1.0 instead of 0.2 (our latent is normalised to unit
+variance per element, and alpha >= 500 makes the clamp bind almost everywhere, so it sets the
+step: 0.2 cut joint-limit violations by only ~20 %), and the cost is evaluated at the one-step
+endpoint estimate z + (1 - u) v rather than at the noisy z_u (``GuidanceConfig.endpoint``);
+``GuidanceConfig(clamp=0.2, endpoint=False)`` is the paper's literal setting. With the clamped,
+sign-like step, lambda_col = 0.01 leaves the collision barrier little say; ``--lam-col 100`` in
+train.py halves the teacher's self-collision frames but its reflow student collided more.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from .features import decode, euler_zyx_to_matrix
+from .fk import G1Kinematics
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """The paper's weights and schedule (SafeFlow, Implementation Details)."""
+
+    lam_lim: float = 1.0
+    # The paper's 0.01 is kept. 100 halves the guided teacher's self-collision frames, but the
+    # reflow student distilled from that teacher collided more (SC 2.6x Flow), so it is not shipped.
+    lam_col: float = 0.01
+    lam_sm: float = 0.1
+    lam_stab: float = 1.0
+    beta_q: float = 50.0
+    beta_c: float = 10.0
+    alpha_start: float = 500.0
+    alpha_end: float = 10000.0
+    # Adapted (see module docstring): the paper clamps at 0.2; here the clamp binds on nearly
+    # every latent element (alpha >= 500), so it is the step size; 0.2 in our unit-variance latent
+    # removed only ~20 % of joint-limit violations, 1.0 removed them on the validation prompts.
+    clamp: float = 1.0
+    endpoint: bool = True  # evaluate C at the one-step estimate z + (1 - u) v instead of at z_u
+
+    def alpha(self, u: float) -> float:
+        return self.alpha_start + (self.alpha_end - self.alpha_start) * float(u)
+
+
+def joint_limits(kin: G1Kinematics) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) rad, from g1_limits/g1_29dof.toml when present, else the URDF."""
+    try:
+        from flowguard.robot import RobotSpec
+
+        spec = RobotSpec.g1()
+        names = list(spec.joint_names)
+        idx = [names.index(n) for n in kin.joint_names]
+        return np.asarray(spec.q_min, float)[idx], np.asarray(spec.q_max, float)[idx]
+    except Exception:  # the helper module may not exist yet; the URDF holds the same limits
+        return kin.tree.lower.copy(), kin.tree.upper.copy()
+
+
+def load_spheres(kin: G1Kinematics, path: Optional[Path] = None):
+    """Sphere model: (link_idx (K,), offset (K, 3), radius (K,), pairs (P, 2), margin)."""
+    path = Path(path or REPO / "g1_limits" / "collision_spheres.toml")
+    with open(path, "rb") as fh:
+        cfg = tomllib.load(fh)
+    names = [s["name"] for s in cfg["sphere"]]
+    link = np.array([kin.link_index[s["link"]] for s in cfg["sphere"]])
+    off = np.array([s["offset"] for s in cfg["sphere"]], float)
+    rad = np.array([s["radius"] for s in cfg["sphere"]], float)
+    pairs = np.array([[names.index(p["a"]), names.index(p["b"])] for p in cfg["pair"]])
+    return link, off, rad, pairs, float(cfg.get("margin", 0.03))
+
+
+class PhysicsCost(nn.Module):
+    """C(x_ref) of the paper on decoded frames; returns per-sample costs (B,)."""
+
+    def __init__(self, kin: G1Kinematics, config: GuidanceConfig = GuidanceConfig()):
+        super().__init__()
+        self.kin, self.cfg = kin, config
+        lo, hi = joint_limits(kin)
+        self.register_buffer("q_min", torch.tensor(lo, dtype=torch.float32))
+        self.register_buffer("q_max", torch.tensor(hi, dtype=torch.float32))
+        link, off, rad, pairs, margin = load_spheres(kin)
+        self.register_buffer("s_link", torch.tensor(link))
+        self.register_buffer("s_off", torch.tensor(off, dtype=torch.float32))
+        self.register_buffer("s_rad", torch.tensor(rad, dtype=torch.float32))
+        self.register_buffer("pairs", torch.tensor(pairs))
+        self.margin = margin
+
+    def terms(self, q: torch.Tensor, root: torch.Tensor, rpy: torch.Tensor, n_hist: int = 2) -> dict:
+        """The four costs (B,) each on frames (B, T, 29), (B, T, 3), (B, T, 3); the first
+        ``n_hist`` frames enter only the finite differences."""
+        qf = q[:, n_hist:]
+        lim = (torch.relu(qf - self.q_max) ** 2 + torch.relu(self.q_min - qf) ** 2).sum((1, 2))
+        R, p = self.kin(q, root, euler_zyx_to_matrix(rpy))
+        c = self.kin.com(R, p)  # (B, T, 3)
+        centres = self.kin.points(R[:, n_hist:], p[:, n_hist:], self.s_link, self.s_off)
+        a, b = self.pairs[:, 0], self.pairs[:, 1]
+        d = (centres[..., a, :] - centres[..., b, :]).norm(dim=-1)
+        col = (torch.relu(self.s_rad[a] + self.s_rad[b] + self.margin - d) ** 2).sum((1, 2))
+        dq, d2q = q.diff(dim=1)[:, n_hist - 1:], q.diff(n=2, dim=1)[:, n_hist - 2:]
+        sm = (dq ** 2).sum((1, 2)) + self.cfg.beta_q * (d2q ** 2).sum((1, 2))
+        dc, d2c = c.diff(dim=1)[:, n_hist - 1:], c.diff(n=2, dim=1)[:, n_hist - 2:]
+        stab = (dc ** 2).sum((1, 2)) + self.cfg.beta_c * (d2c ** 2).sum((1, 2))
+        return {"lim": lim, "col": col, "sm": sm, "stab": stab}
+
+    def forward(self, q, root, rpy, n_hist: int = 2) -> torch.Tensor:
+        t = self.terms(q, root, rpy, n_hist)
+        c = self.cfg
+        return c.lam_lim * t["lim"] + c.lam_col * t["col"] + c.lam_sm * t["sm"] + c.lam_stab * t["stab"]
+
+
+def segment_cost(cost: PhysicsCost, vae, z, cond, feat_mean, feat_std) -> torch.Tensor:
+    """C(Dec(history, z)) per sample (B,), differentiable in z.
+
+    ``cond`` carries the normalised history features and the executed history frames
+    (``hist_q`` (B, 2, 29), ``hist_root`` (B, 2, 3), ``hist_rpy`` (B, 2, 3)).
+    """
+    fut = vae.decode(cond["hist"], z) * feat_std + feat_mean
+    q, root, rpy = decode(fut, cond["hist_rpy"][:, -1, 2], cond["hist_root"][:, -1, :2])
+    q = torch.cat([cond["hist_q"], q], 1)
+    root = torch.cat([cond["hist_root"], root], 1)
+    rpy = torch.cat([cond["hist_rpy"], rpy], 1)
+    return cost(q, root, rpy)
+
+
+def guidance_term(cost, vae, z, u, cond, feat_mean, feat_std, config: GuidanceConfig, v=None) -> torch.Tensor:
+    """alpha(u) * grad_z C, clamped per element to +-config.clamp (B, D).
+
+    With ``config.endpoint`` and the velocity ``v``, the cost is taken at the straight-line
+    estimate of the final latent, z + (1 - u) v (v held constant), so early steps see the
+    motion they are heading to rather than a decoded noisy latent.
+    """
+    with torch.enable_grad():
+        base = z + (1.0 - float(u)) * v if (config.endpoint and v is not None) else z
+        zz = base.detach().requires_grad_(True)
+        c = segment_cost(cost, vae, zz, cond, feat_mean, feat_std).sum()
+        (g,) = torch.autograd.grad(c, zz)
+    return (config.alpha(u) * g).clamp(-config.clamp, config.clamp)

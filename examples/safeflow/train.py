@@ -1,0 +1,231 @@
+"""Train the reference SafeFlow model: VAE, then the velocity field, then physics-aware reflow.
+
+    python -m examples.safeflow.train [--motions DIR] [--out DIR] [--quick]
+
+Writes ``safeflow.pt`` (a plain state dict, loads with ``weights_only=True``) and
+``loss_curves.png`` into ``--out`` (default: the shipped checkpoint folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .data import STAND_PROMPTS, VAL_CLIPS, default_motions_dir, load_clips, make_windows
+from .features import decode
+from .fk import G1Kinematics
+from .generator import SafeFlowModel
+from .guidance import GuidanceConfig, PhysicsCost
+from .reflow import reflow_loss, teacher_pairs
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
+
+
+def _embed(prompts: list) -> np.ndarray:
+    from flowguard.encoders import get_encoder
+
+    return np.asarray(get_encoder("minilm").encode(list(prompts)), np.float32)
+
+
+def _pick_prompts(pid: np.ndarray, rng) -> np.ndarray:
+    """One prompt per window, uniformly among its (-1 padded) prompt ids."""
+    n = (pid >= 0).sum(1)
+    return pid[np.arange(len(pid)), (rng.random(len(pid)) * n).astype(int)]
+
+
+def history_frames(feat: torch.Tensor) -> tuple:
+    """Executed-frame view (q, root, rpy) of unnormalised history features (B, 2, 56), yaw/xy from 0."""
+    B = feat.shape[0]
+    return decode(feat, torch.zeros(B), torch.zeros(B, 2))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--motions", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=CHECKPOINT_DIR)
+    ap.add_argument("--quick", action="store_true", help="a few hundred steps per stage (smoke test)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (1 is faster on a busy machine)")
+    ap.add_argument("--vae-steps", type=int, default=2500)
+    ap.add_argument("--flow-steps", type=int, default=5000)
+    ap.add_argument("--reflow-pairs", type=int, default=8192)
+    ap.add_argument("--reflow-steps", type=int, default=2500)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", type=Path, default=None,
+                    help="a safeflow.pt whose VAE and flow are kept: only reflow is redone")
+    ap.add_argument("--guidance-clamp", type=float, default=GuidanceConfig().clamp)
+    ap.add_argument("--lam-col", type=float, default=GuidanceConfig().lam_col)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    t_start = time.time()
+    log = lambda m: print(f"[{time.time() - t_start:6.0f} s] {m}", flush=True)
+
+    kin = G1Kinematics()
+    clips = load_clips(args.motions or default_motions_dir(), kin)
+    win = make_windows(clips, kin)
+    val_ids = [i for i, c in enumerate(clips) if c.name in VAL_CLIPS]
+    tr = ~np.isin(win.clip_ids, val_ids)
+    log(f"{len(clips)} clips, {tr.sum()} train / {(~tr).sum()} val windows, {win.stand.sum()} stand, "
+        f"{len(win.prompts)} prompts")
+    emb = torch.from_numpy(_embed(win.prompts))
+
+    curves = {}
+    model = SafeFlowModel()
+    feat = torch.from_numpy(win.feat)
+    ftr = feat[torch.from_numpy(tr)]
+    if args.resume:
+        ck = torch.load(args.resume, map_location="cpu", weights_only=True)
+        model = SafeFlowModel(**ck["config"])
+        model.load_state_dict(ck["state_dict"])
+        args.vae_steps = args.flow_steps = 0
+        old = args.resume.parent / "loss_curves.json"
+        if old.exists():  # keep the VAE and flow curves of the run being resumed
+            with open(old) as fh:
+                curves.update({k: (v["train"], [tuple(x) for x in v["val"]])
+                               for k, v in json.load(fh).items() if k != "reflow"})
+        log(f"resumed VAE and flow from {args.resume}")
+    else:
+        model.feat_mean.copy_(ftr.reshape(-1, 56).mean(0))
+        model.feat_std.copy_(ftr.reshape(-1, 56).std(0).clamp_min(1e-3))
+    mean, std = model.feat_mean, model.feat_std
+    fn = (feat - mean) / std
+    fn_tr, fn_va = fn[torch.from_numpy(tr)], fn[torch.from_numpy(~tr)]
+    pid_tr = win.prompt_ids[tr]
+
+    # ---- VAE -----------------------------------------------------------------------------
+    vae = model.vae
+    opt = torch.optim.AdamW(vae.parameters(), 1e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=max(args.vae_steps, 1), pct_start=0.05)
+    beta = 1e-3
+    hist_l, val_l = [], []
+    for step in range(args.vae_steps):
+        idx = torch.randint(len(fn_tr), (args.batch,))
+        w = fn_tr[idx]
+        mu, lv = vae.encode(w)
+        z = mu + (0.5 * lv).exp() * torch.randn_like(mu)
+        rec = ((vae.decode(w[:, :2], z) - w[:, 2:]) ** 2).mean()
+        kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp())).sum(1).mean()
+        loss = rec + beta * kl
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        hist_l.append(rec.item())
+        if step % 500 == 0 or step == args.vae_steps - 1:
+            with torch.no_grad():
+                mu_v, _ = vae.encode(fn_va)
+                vr = ((vae.decode(fn_va[:, :2], mu_v) - fn_va[:, 2:]) ** 2).mean().item()
+            val_l.append((step, vr))
+            log(f"vae {step}: rec {np.mean(hist_l[-100:]):.4f} kl {kl.item():.1f} val rec {vr:.4f}")
+    if hist_l:
+        curves["vae"] = (hist_l, val_l)
+    with torch.no_grad():
+        mu_all = torch.cat([vae.encode(fn[i:i + 4096])[0] for i in range(0, len(fn), 4096)])
+        if not args.resume:
+            model.z_mean.copy_(mu_all[torch.from_numpy(tr)].mean(0))
+            model.z_std.copy_(mu_all[torch.from_numpy(tr)].std(0).clamp_min(1e-3))
+    zn = (mu_all - model.z_mean) / model.z_std
+    zn_tr = zn[torch.from_numpy(tr)]
+    zn_va = zn[torch.from_numpy(~tr)]
+    pid_va = win.prompt_ids[~tr]
+
+    # ---- velocity field --------------------------------------------------------------------
+    def flow_train(net, steps, lr, sample_batch, name):
+        if steps <= 0:
+            return
+        opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps, pct_start=0.05)
+        hl, vl = [], []
+        for step in range(steps):
+            loss = sample_batch()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            hl.append(loss.item())
+            if step % 1000 == 0 or step == steps - 1:
+                vl.append((step, val_loss(net)))
+                log(f"{name} {step}: loss {np.mean(hl[-100:]):.4f} val {vl[-1][1]:.4f}")
+        curves[name] = (hl, vl)
+
+    def rf_loss(net, z1, hist, text, mask):
+        B = z1.shape[0]
+        z0 = torch.randn_like(z1)
+        u = torch.rand(B)
+        zu = u[:, None] * z1 + (1 - u[:, None]) * z0
+        return ((net(zu, u, hist, text, mask) - (z1 - z0)) ** 2).mean()
+
+    vgen = torch.Generator().manual_seed(1)
+    vidx = torch.randint(len(zn_va), (1024,), generator=vgen)
+    vtext = emb[_pick_prompts(pid_va[vidx.numpy()], np.random.default_rng(1))]
+
+    def val_loss(net):
+        with torch.no_grad():
+            torch.manual_seed(123)
+            return rf_loss(net, zn_va[vidx], fn_va[vidx, :2], vtext, None).item()
+
+    def flow_batch():
+        idx = torch.randint(len(zn_tr), (args.batch,))
+        text = emb[_pick_prompts(pid_tr[idx.numpy()], rng)]
+        mask = torch.rand(args.batch) > 0.1  # condition dropout for classifier-free guidance
+        return rf_loss(model.flow, zn_tr[idx], fn_tr[idx, :2], text, mask)
+
+    flow_train(model.flow, args.flow_steps, 5e-4, flow_batch, "flow")
+
+    # ---- physics-aware reflow --------------------------------------------------------------
+    model.eval()
+    gcfg = GuidanceConfig(clamp=args.guidance_clamp, lam_col=args.lam_col)
+    cost = PhysicsCost(kin, gcfg)
+    idx = torch.randint(len(zn_tr), (args.reflow_pairs,))
+    hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
+    cond = {
+        "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
+        "cfg": torch.tensor([[5.0, 3.0]]).expand(len(idx), 2),
+        "hist_q": hq, "hist_root": hr, "hist_rpy": hrpy,
+    }
+    for p in model.parameters():
+        p.requires_grad_(False)
+    z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log)
+    for p in model.parameters():
+        p.requires_grad_(True)
+    model.train()
+    model.reflow.load_state_dict(model.flow.state_dict())
+
+    def reflow_batch():
+        i = torch.randint(len(z0), (args.batch,))
+        return reflow_loss(model.reflow, z0[i], z1[i], cond["hist"][i], cond["text"][i])
+
+    flow_train(model.reflow, args.reflow_steps, 2e-4, reflow_batch, "reflow")
+
+    # ---- save ------------------------------------------------------------------------------
+    args.out.mkdir(parents=True, exist_ok=True)
+    sd = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    torch.save({"state_dict": sd, "config": model.config, "prompts": win.prompts,
+                "val_clips": list(VAL_CLIPS), "stand_prompts": list(STAND_PROMPTS),
+                "train_seconds": time.time() - t_start,
+                "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col}, args.out / "safeflow.pt")
+    with open(args.out / "loss_curves.json", "w") as fh:
+        json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
+    try:
+        from flowguard.plots import plot_safeflow_loss_curves
+
+        plot_safeflow_loss_curves(curves, args.out / "loss_curves.png")
+    except ImportError as exc:
+        log(f"no loss-curve PNG ({exc})")
+    log(f"saved {args.out / 'safeflow.pt'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,113 @@
+"""The shipped SafeFlow generator: loading, sampling, the probe hook and physics guidance."""
+
+import numpy as np
+import pytest
+import torch
+
+from examples.safeflow import CHECKPOINT, load_pretrained
+from examples.safeflow.guidance import GuidanceConfig, guidance_term, segment_cost
+from flowguard.errors import InputValidationError
+from flowguard.protocols import MotionGenerator, Segment, has_velocity_field
+
+pytestmark = pytest.mark.skipif(not CHECKPOINT.exists(), reason=f"no shipped checkpoint at {CHECKPOINT}")
+
+
+@pytest.fixture(scope="module")
+def gens():
+    return {v: load_pretrained(v) for v in ("flow", "guided", "reflow")}
+
+
+@pytest.fixture(scope="module")
+def emb():
+    rng = np.random.default_rng(0)
+    e = rng.normal(size=384).astype(np.float32)
+    return e / np.linalg.norm(e)  # any unit vector works as a MiniLM-like embedding
+
+
+def test_protocol_attributes(gens):
+    g = gens["reflow"]
+    assert isinstance(g, MotionGenerator) and has_velocity_field(g)
+    assert (g.history_frames, g.future_frames, g.fps, g.embedding_dim) == (2, 8, 50.0, 384)
+    assert len(g.joint_names) == 29 and g.joint_names[0] == "left_hip_pitch_joint"
+    assert (gens["flow"].nfe, gens["guided"].nfe, g.nfe) == (10, 10, 1)
+
+
+@pytest.mark.parametrize("variant", ["flow", "guided", "reflow"])
+def test_sample_shapes_finite_and_seeded(gens, emb, variant):
+    g = gens[variant]
+    h = g.initial_history()
+    a = g.sample(h, emb, seed=3)
+    b = g.sample(h, emb, seed=3)
+    c = g.sample(h, emb, seed=4)
+    assert isinstance(a, Segment) and a.joint_pos.shape == (8, 29) and a.root_pos.shape == (8, 3)
+    assert a.is_finite()
+    np.testing.assert_array_equal(a.joint_pos, b.joint_pos)
+    assert not np.allclose(a.joint_pos, c.joint_pos)
+    np.testing.assert_allclose(np.linalg.norm(a.root_quat_wxyz, axis=1), 1.0, atol=1e-9)
+    # world frame continues the history: the first new frame is near the last executed one
+    assert np.linalg.norm(a.root_pos[0] - h.root_pos[-1]) < 0.1
+
+
+def test_probe_gets_a_velocity_differentiable_in_z(gens, emb):
+    g = gens["flow"]
+    calls = []
+
+    def probe(velocity_fn, z, u, cond, v=None):
+        zz = z.detach().clone().requires_grad_(True)
+        out = velocity_fn(zz, u, cond)
+        (grad,) = torch.autograd.grad(out.pow(2).sum(), zz)
+        calls.append((u, float(grad.abs().sum()), torch.allclose(out, v, rtol=1e-4, atol=1e-4)))
+        # batch-expandable condition: B copies give B identical velocities
+        big = {k: t.expand(3, *t.shape[1:]) for k, t in cond.items()}
+        vb = velocity_fn(z.detach().expand(3, -1), u, big)
+        assert torch.allclose(vb, vb[:1].expand_as(vb), atol=1e-5)
+
+    g.sample(g.initial_history(), emb, probe=probe, seed=0)
+    assert [round(c[0], 6) for c in calls] == [round(k / 10, 6) for k in range(10)]
+    assert all(c[1] > 0 for c in calls) and all(c[2] for c in calls)
+
+
+def test_guided_cost_decreases_along_negative_gradient(gens, emb):
+    g = gens["guided"]
+    m = g.model
+    cond = g.make_cond(g.initial_history(), emb)
+    z = torch.randn(4, m.config["latent_dim"], generator=torch.Generator().manual_seed(0)) * 2
+    cond = {k: t.expand(4, *t.shape[1:]) for k, t in cond.items()}
+    from examples.safeflow.generator import _LatentDecoder
+
+    dec = _LatentDecoder(m)
+    zz = z.clone().requires_grad_(True)
+    c0 = segment_cost(g.cost, dec, zz, cond, m.feat_mean, m.feat_std)
+    (grad,) = torch.autograd.grad(c0.sum(), zz)
+    with torch.no_grad():
+        c1 = segment_cost(g.cost, dec, z - 1e-3 * grad / grad.norm(dim=1, keepdim=True), cond, m.feat_mean, m.feat_std)
+    assert (c1 < c0.detach()).all()
+    term = guidance_term(g.cost, dec, z, 0.5, cond, m.feat_mean, m.feat_std, GuidanceConfig())
+    assert term.abs().max() <= GuidanceConfig().clamp + 1e-7
+
+
+def test_joint_limit_cost_is_zero_inside_and_quadratic_outside(gens):
+    cost = gens["guided"].cost
+    q = torch.zeros(1, 10, 29)
+    root = torch.zeros(1, 10, 3)
+    root[..., 2] = 0.75
+    rpy = torch.zeros(1, 10, 3)
+    assert float(cost.terms(q, root, rpy)["lim"]) == 0.0
+    q[0, 5, 3] = float(cost.q_max[3]) + 0.1  # left knee over its upper limit in one future frame
+    assert float(cost.terms(q, root, rpy)["lim"]) == pytest.approx(0.01, rel=1e-4)
+
+
+def test_bad_inputs_raise(gens, emb):
+    g = gens["reflow"]
+    h = g.initial_history()
+    with pytest.raises(InputValidationError):
+        g.sample(h, emb[:100])
+    with pytest.raises(InputValidationError):
+        g.sample(h, np.full(384, np.nan, np.float32))
+    with pytest.raises(InputValidationError):
+        g.sample(Segment(np.zeros((2, 23)), np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), 50.0), emb)
+    bad = Segment(np.full((2, 29), np.nan), h.root_pos, h.root_quat_wxyz, 50.0)
+    with pytest.raises(InputValidationError):
+        g.sample(bad, emb)
+    with pytest.raises(InputValidationError):
+        load_pretrained("diffusion")
