@@ -1,0 +1,403 @@
+"""Closed-loop tracking of a 50 fps reference in MuJoCo: the streaming ``Tracker`` and ``track``.
+
+Per 50 Hz reference frame the tracker runs ``PHYSICS_PER_FRAME = 10`` physics
+steps (500 Hz). Every ``qp_every`` physics steps it re-solves the whole-body QP
+(:mod:`.controller`); on every physics step it applies ``tau* + Kp (q_des - q) +
+Kd (v_des - v)``, with ``q_des, v_des`` the QP's predicted joint trajectory,
+clipped at the URDF effort limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from . import reference as refmod
+from . import sim
+from .controller import Gains, Target, WholeBodyQP, low_level_gains
+
+PHYSICS_PER_FRAME = 10
+FALL_HEIGHT = 0.3  # m, pelvis height below which the robot has fallen (paper: base height > 0.3 m)
+REF_CONTACT_HEIGHT = 0.04  # m, reference sole height below which a foot is in contact
+REF_CONTACT_SPEED = 0.5  # m/s
+ACT_CONTACT_HEIGHT = 0.015  # m, actual sole height that counts as touching the floor
+POINT_CONTACT_HEIGHT = 0.006  # m, a sole corner below this may carry force
+LANDING_HEIGHT = 0.04  # m, a reference-contact foot this close to the floor is landing
+LIFT_MARGIN = 0.01  # m, capture point must be this far inside the support before a foot lifts
+POLYGON_MARGIN = 0.04  # m, CoM target kept this far inside the support polygon
+SOLE_CENTER = np.array([0.035, 0.0, -0.035])
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    """State after one reference frame.
+
+    Attributes:
+        q: (36,) MuJoCo order qpos: root_pos (m), root_quat_wxyz, joint_pos (rad).
+        qvel: (35,) MuJoCo qvel.
+        frame: index of the frame just executed (0-based).
+        fallen: pelvis below 0.3 m.
+        saturation: fraction of (physics step, joint) samples at the torque limit in this frame.
+        qp_failures: QP solves that did not converge in this frame.
+        contact: (2,) left/right contact used by the controller at the end of the frame.
+    """
+
+    q: np.ndarray
+    qvel: np.ndarray
+    frame: int
+    fallen: bool
+    saturation: float
+    qp_failures: int
+    contact: np.ndarray
+
+
+class Tracker:
+    """Streaming whole-body tracker: ``reset(q0)`` then ``step(ref_frame)`` once per 50 Hz frame.
+
+    Args:
+        qp_every: physics steps between QP solves (1 = 500 Hz QP, 10 = 50 Hz).
+        gains: controller gains.
+    """
+
+    def __init__(self, qp_every: int = 2, gains: Gains | None = None):
+        import mujoco
+        import pinocchio as pin
+
+        if not 1 <= qp_every <= PHYSICS_PER_FRAME:
+            raise ValueError(f"qp_every must be in [1, {PHYSICS_PER_FRAME}]; got {qp_every}")
+        self.mujoco, self.pin = mujoco, pin
+        self.qp_every = qp_every
+        self.mj_model = sim.build_mujoco()
+        self.mj_data = mujoco.MjData(self.mj_model)
+        self.pin_model = sim.build_pinocchio()
+        self.ref_data = self.pin_model.createData()
+        self.qp = WholeBodyQP(self.pin_model, gains)
+        self.kp, self.kd = low_level_gains()
+        self.tau_lim = sim.effort_limits()
+        self.foot_ids = self.qp.foot_ids
+        self.dt_frame = PHYSICS_PER_FRAME * sim.PHYSICS_DT
+
+    # -- public API ----------------------------------------------------------
+    def reset(self, q0, ground_align: bool = True) -> TrackerState:
+        """Place the robot at rest at ``q0``.
+
+        Args:
+            q0: (36,) root_pos, root_quat_wxyz, joint_pos, or a frame dict with those keys.
+            ground_align: shift z so the lowest sole point of ``q0`` touches the floor;
+                the same shift is applied to every later reference frame.
+        """
+        qpos = self._frame_qpos(q0)
+        self.z_offset = 0.0
+        if ground_align:
+            self.z_offset = -self._ref_sole_min(sim.mj_to_pin_q(qpos))
+            qpos[2] += self.z_offset
+        # Start with the feet the reference puts near the floor laid flat (as step() will).
+        q = refmod.flatten_feet(self.pin_model, self.ref_data, sim.mj_to_pin_q(qpos))
+        if ground_align:
+            # Rest on the higher of the feet that are near the floor and let the IK bend
+            # the other leg up: a nearly straight leg cannot reach further down.
+            self.pin.framesForwardKinematics(self.pin_model, self.ref_data, q)
+            h = np.array([self._sole_min(self.ref_data, fid) for fid in self.foot_ids])
+            dz = -float(np.max(h[h < h.min() + refmod.PLANT_HEIGHT]))
+            q[2] += dz
+            self.z_offset += dz
+            q = refmod.plant_feet(self.pin_model, self.ref_data, q)
+        qpos = sim.pin_to_mj_q(q)
+        d = self.mj_data
+        self.mujoco.mj_resetData(self.mj_model, d)
+        d.qpos[:] = qpos
+        self.mujoco.mj_forward(self.mj_model, d)
+        self.frame = -1
+        self.prev_ref = None
+        self.offset_xy = np.zeros(2)
+        self.tau_ff = np.zeros(29)
+        self.plan = None
+        self.fallen = False
+        return self._state(0.0, 0, np.ones(2, bool))
+
+    def step(self, ref_frame) -> TrackerState:
+        """Track one 50 Hz reference frame (10 physics steps).
+
+        Args:
+            ref_frame: (36,) root_pos, root_quat_wxyz, joint_pos, or a dict with those keys.
+        """
+        qpos_ref = self._frame_qpos(ref_frame)
+        qpos_ref[2] += self.z_offset
+        q_ref = sim.mj_to_pin_q(qpos_ref)
+        info = self._reference_info(q_ref)
+        prev = self.prev_ref or info
+        self.prev_ref = info
+        self.frame += 1
+        m, d = self.mj_model, self.mj_data
+        sat = 0
+        fails = 0
+        contact = np.ones(2, bool)
+        for s in range(PHYSICS_PER_FRAME):
+            q = sim.mj_to_pin_q(d.qpos)
+            v = sim.mj_to_pin_v(d.qpos, d.qvel)
+            if s % self.qp_every == 0:
+                u = (s + self.qp_every) / PHYSICS_PER_FRAME
+                target, contact = self._target(q, v, prev, info, u)
+                a, tau, _, ok = self.qp.solve(q, v, target)
+                if not ok:
+                    fails += 1
+                    a = np.zeros(35)
+                    a[6:] = self.qp.gains.kp_post * (target.q[7:] - q[7:]) - self.qp.gains.kd_post * v[6:]
+                    tau = self.tau_ff
+                self.tau_ff = tau
+                self.plan = (q[7:].copy(), v[6:].copy(), a[6:].copy(), s)
+            q0, v0, a0, s0 = self.plan
+            t = (s - s0) * sim.PHYSICS_DT
+            q_des = q0 + v0 * t + 0.5 * a0 * t * t
+            v_des = v0 + a0 * t
+            tau = self.tau_ff + self.kp * (q_des - q[7:]) + self.kd * (v_des - v[6:])
+            sat += int(np.sum(np.abs(tau) >= self.tau_lim))
+            d.ctrl[:] = np.clip(tau, -self.tau_lim, self.tau_lim)
+            self.mujoco.mj_step(m, d)
+        self.fallen = self.fallen or d.qpos[2] < FALL_HEIGHT or not np.all(np.isfinite(d.qpos))
+        return self._state(sat / (PHYSICS_PER_FRAME * 29), fails, contact)
+
+    # -- internals -----------------------------------------------------------
+    @staticmethod
+    def _frame_qpos(frame) -> np.ndarray:
+        if isinstance(frame, dict):
+            qpos = np.concatenate([frame["root_pos"], frame["root_quat_wxyz"], frame["joint_pos"]]).astype(np.float64)
+        else:
+            qpos = np.array(frame, dtype=np.float64).reshape(-1)
+        if qpos.shape != (36,) or not np.all(np.isfinite(qpos)):
+            from flowguard.errors import InputValidationError
+
+            raise InputValidationError(f"a reference frame must be 36 finite numbers (root 3, quat wxyz 4, joints 29); got {qpos.shape}")
+        qpos[3:7] /= np.linalg.norm(qpos[3:7])
+        return qpos
+
+    def _ref_sole_min(self, q) -> float:
+        self.pin.framesForwardKinematics(self.pin_model, self.ref_data, q)
+        return float(min(self._sole_min(self.ref_data, fid) for fid in self.foot_ids))
+
+    @staticmethod
+    def _sole_min(data, fid) -> float:
+        M = data.oMf[fid]
+        return float(np.min((M.rotation @ sim.SOLE_POINTS.T)[2] + M.translation[2]))
+
+    def _reference_info(self, q_ref) -> dict:
+        pin, m, d = self.pin, self.pin_model, self.ref_data
+        q_ref = refmod.flatten_feet(m, d, q_ref)
+        pin.framesForwardKinematics(m, d, q_ref)
+        com = pin.centerOfMass(m, d, q_ref).copy()
+        feet = [d.oMf[fid].copy() for fid in self.foot_ids]
+        torso_rot = d.oMf[self.qp.torso_id].rotation.copy()
+        sole = np.array([self._sole_min(d, fid) for fid in self.foot_ids])
+        info = {"q": q_ref, "com": com, "feet": feet, "sole": sole, "torso_rot": torso_rot}
+        prev = self.prev_ref
+        if prev is None:
+            info.update(v=np.zeros(35), vcom=np.zeros(3), vfeet=np.zeros((2, 3)))
+        else:
+            info["v"] = pin.difference(m, prev["q"], q_ref) / self.dt_frame
+            info["vcom"] = (com - prev["com"]) / self.dt_frame
+            info["vfeet"] = np.array([(f.translation - p.translation) / self.dt_frame for f, p in zip(feet, prev["feet"])])
+        speed = np.linalg.norm(info["vfeet"], axis=1)
+        info["contact"] = (sole < REF_CONTACT_HEIGHT) & (speed < REF_CONTACT_SPEED)
+        return info
+
+    def _target(self, q, v, prev, info, u):
+        """Task targets for the QP: the reference shifted onto the robot's actual support.
+
+        Contact logic: a foot is in contact when it touches the floor and the reference
+        stands on it. A foot the reference lifts is *held* on the floor until the
+        capture point (CoM + CoM velocity / omega) is inside the remaining support
+        polygon, while the CoM target is already clamped into that polygon: the
+        weight shifts first, then the foot lifts (retargeted clips often lift a foot
+        with the G1's CoM still several cm outside the stance foot).
+        """
+        pin, m, d = self.pin, self.pin_model, self.qp.data
+        pin.framesForwardKinematics(m, d, q)
+        act_feet = [d.oMf[fid] for fid in self.foot_ids]
+        pts = np.vstack([(f.rotation @ sim.SOLE_POINTS.T).T + f.translation for f in act_feet])  # (8, 3)
+        touching = pts[:, 2] < POINT_CONTACT_HEIGHT
+        low = np.array([pts[4 * k: 4 * k + 4, 2].min() for k in range(2)])
+        on_ground = low < ACT_CONTACT_HEIGHT
+        ref_c = info["contact"]
+        stance = on_ground & ref_c
+        if not stance.any():
+            stance = on_ground.copy()
+        # Feet the reference stands on that hover just above the floor are landing: they
+        # count in the support polygon and are sent straight down, flat.
+        landing = ref_c & ~on_ground & (low < LANDING_HEIGHT)
+        sup_feet = stance | landing
+        contact = stance.copy()
+        lifting = on_ground & ~stance
+        if lifting.any() and sup_feet.any():
+            com_act = pin.centerOfMass(m, d, q, v)
+            vcom = d.vcom[0]
+            omega = np.sqrt(9.81 / max(com_act[2] - pts[:, 2].min(), 0.3))
+            cp = com_act[:2] + vcom[:2] / omega
+            poly = pts[np.repeat(sup_feet, 4), :2]
+            if not (_inside(cp, poly, LIFT_MARGIN) and _inside(com_act[:2], poly, LIFT_MARGIN)):
+                contact |= lifting
+        if contact.any():
+            act_c = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(act_feet, contact) if c], axis=0)
+            ref_cc = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(info["feet"], contact) if c], axis=0)
+            self.offset_xy = act_c - ref_cc
+        off = np.array([*self.offset_xy, 0.0])
+        q_t = info["q"].copy()
+        q_t[7:] = prev["q"][7:] + u * (info["q"][7:] - prev["q"][7:])
+        com = prev["com"] + u * (info["com"] - prev["com"]) + off
+        active = touching & np.repeat(contact, 4)
+        if contact.any() and not active.any():
+            active = np.repeat(contact, 4)
+        if sup_feet.any():
+            com[:2] = _clamp_to_polygon(com[:2], pts[np.repeat(sup_feet, 4), :2], POLYGON_MARGIN)
+        elif contact.any():
+            com[:2] = _clamp_to_polygon(com[:2], pts[active, :2], POLYGON_MARGIN)
+        foot_pos = np.array([f.translation + off for f in info["feet"]])
+        foot_rot = np.array([f.rotation for f in info["feet"]])
+        floor_z = -SOLE_CENTER[2] - 0.003  # foot-frame height of a flat foot pressed on the floor
+        for k in range(2):
+            if ref_c[k]:
+                yaw = np.arctan2(foot_rot[k][1, 0], foot_rot[k][0, 0])
+                foot_rot[k] = pin.rpy.rpyToMatrix(0.0, 0.0, yaw)
+                foot_pos[k, 2] = floor_z
+            foot_pos[k, 2] = max(foot_pos[k, 2], floor_z)
+        target = Target(
+            q=q_t, v=info["v"], com=com, vcom=info["vcom"],
+            pelvis_rot=pin.Quaternion(info["q"][3:7]).normalized().toRotationMatrix(),
+            torso_rot=info["torso_rot"],
+            foot_pos=foot_pos, foot_rot=foot_rot,
+            foot_vel=info["vfeet"], contact=contact, points=active,
+        )
+        return target, contact
+
+    def _state(self, sat, fails, contact) -> TrackerState:
+        d = self.mj_data
+        return TrackerState(
+            q=d.qpos.copy(), qvel=d.qvel.copy(), frame=self.frame, fallen=bool(self.fallen),
+            saturation=float(sat), qp_failures=int(fails), contact=contact.copy(),
+        )
+
+
+def _inside(p: np.ndarray, pts: np.ndarray, margin: float) -> bool:
+    """Whether ``p`` (2,) lies inside the convex hull of ``pts`` (N, 2) by at least ``margin`` (m)."""
+    try:
+        eq = ConvexHull(pts).equations
+    except Exception:  # noqa: BLE001 - degenerate support (edge or point): never "inside"
+        return False
+    return bool(np.all(eq[:, :2] @ p + eq[:, 2] + margin <= 0))
+
+
+def _clamp_to_polygon(p: np.ndarray, pts: np.ndarray, margin: float) -> np.ndarray:
+    """Project ``p`` (2,) into the convex hull of ``pts`` (N, 2) shrunk toward its centroid.
+
+    The shrink moves every hull vertex ``margin`` (m) toward the centroid.
+
+    With fewer than three non-collinear points the support is a segment or a point
+    and ``p`` is projected onto it.
+    """
+    try:
+        hull = ConvexHull(pts)
+        verts = pts[hull.vertices]
+    except Exception:  # noqa: BLE001 - Qhull raises on degenerate (collinear/duplicate) input
+        i, j = np.unravel_index(np.argmax(((pts[:, None] - pts[None]) ** 2).sum(-1)), (len(pts), len(pts)))
+        a, b = pts[i], pts[j]
+        t = np.clip(np.dot(p - a, b - a) / max(np.dot(b - a, b - a), 1e-12), 0, 1)
+        return a + t * (b - a)
+    eq = hull.equations  # n.x + c <= 0 inside, unit normals
+    if np.all(eq[:, :2] @ p + eq[:, 2] + margin <= 0):
+        return p
+    # Shrink toward the centroid, then take the nearest point on the shrunk boundary.
+    c = verts.mean(axis=0)
+    scale = np.clip(1 - margin / np.maximum(np.linalg.norm(verts - c, axis=1), 1e-6), 0.1, 1)
+    verts = c + (verts - c) * scale[:, None]
+    best, bd = p, np.inf
+    for i in range(len(verts)):
+        a, b = verts[i], verts[(i + 1) % len(verts)]
+        t = np.clip(np.dot(p - a, b - a) / max(np.dot(b - a, b - a), 1e-12), 0, 1)
+        x = a + t * (b - a)
+        dist = np.linalg.norm(p - x)
+        if dist < bd:
+            best, bd = x, dist
+    return best
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Outcome of :func:`track`.
+
+    Attributes:
+        metrics: :class:`flowguard.evaluation.TrackingMetrics` over valid frames.
+        executed: joint_pos (T_e, 29), root_pos (T_e, 3), root_quat_wxyz (T_e, 4) of the
+            executed frames (the rollout stops at the fall frame).
+        reference: the 50 fps, ground-aligned reference actually tracked (T frames).
+        saturation: (T_e,) per-frame fraction of torque samples at the effort limit.
+        contact: (T_e, 2) contact flags the controller used.
+        qp_failures: QP solves that did not converge.
+        wall_s: wall-clock seconds of the rollout.
+    """
+
+    metrics: object
+    executed: dict
+    reference: dict
+    saturation: np.ndarray
+    contact: np.ndarray
+    qp_failures: int
+    wall_s: float
+
+    @property
+    def success(self) -> bool:
+        return self.metrics.success
+
+    def summary(self) -> dict:
+        """The JSON object of ``run --json``."""
+        m = self.metrics
+        return {
+            "success": m.success, "fall_frame": m.fall_frame, "frames": m.frames,
+            "e_mpjpe_mm": m.e_mpjpe_mm, "e_gmpjpe_mm": m.e_gmpjpe_mm, "e_dof_deg": m.e_dof_deg,
+            "torque_saturation_rate": m.torque_saturation_rate, "qp_failures": self.qp_failures,
+            "wall_s": round(self.wall_s, 2),
+        }
+
+
+def track(reference: dict, seconds: float | None = None, ground_align: bool = True,
+          qp_every: int = 2, gains: Gains | None = None) -> TrackResult:
+    """Track a whole reference in closed loop and score it.
+
+    Args:
+        reference: joint_pos (T, 29) rad, root_pos (T, 3) m, root_quat_wxyz (T, 4), fps.
+        seconds: track only the first ``seconds`` (None: all).
+        ground_align: shift the clip so its feet touch the floor (see :func:`reference.ground_align`).
+        qp_every: physics steps between QP solves.
+        gains: controller gains.
+
+    Returns:
+        :class:`TrackResult`; the rollout stops at the first frame below 0.3 m.
+    """
+    import time
+
+    from flowguard.evaluation import tracking_metrics
+
+    ref = refmod.resample(reference)
+    if seconds is not None:
+        ref = {**ref, **{k: ref[k][: max(1, int(round(seconds * ref["fps"])))] for k in ("joint_pos", "root_pos", "root_quat_wxyz")}}
+    if ground_align:
+        ref = refmod.ground_align(ref)
+    T = ref["joint_pos"].shape[0]
+    frames = [np.concatenate([ref["root_pos"][t], ref["root_quat_wxyz"][t], ref["joint_pos"][t]]) for t in range(T)]
+    t0 = time.perf_counter()
+    tr = Tracker(qp_every=qp_every, gains=gains)
+    tr.reset(frames[0], ground_align=True)
+    ref["root_pos"] = ref["root_pos"] + np.array([0.0, 0.0, tr.z_offset])
+    qs, sats, contacts, fails = [], [], [], 0
+    for t in range(T):
+        st = tr.step(frames[t])
+        qs.append(st.q)
+        sats.append(st.saturation)
+        contacts.append(st.contact)
+        fails += st.qp_failures
+        if st.fallen:
+            break
+    qs = np.array(qs)
+    executed = {"joint_pos": qs[:, 7:], "root_pos": qs[:, :3], "root_quat_wxyz": qs[:, 3:7]}
+    metrics = tracking_metrics(executed, ref, saturation=np.array(sats))
+    return TrackResult(metrics, executed, ref, np.array(sats), np.array(contacts), fails, time.perf_counter() - t0)
