@@ -143,7 +143,7 @@ class SafeFlowGenerator:
         rpy = quat_to_euler_zyx(h.root_quat_wxyz)
         return {
             "hist": hist_n[None].float(),
-            "text": torch.as_tensor(embedding, dtype=torch.float32)[None],
+            "text": torch.tensor(np.asarray(embedding), dtype=torch.float32)[None],
             "cfg": torch.tensor([self.cfg], dtype=torch.float32),
             "hist_q": torch.tensor(np.array(h.joint_pos), dtype=torch.float32)[None],
             "hist_root": torch.tensor(np.array(h.root_pos), dtype=torch.float32)[None],
