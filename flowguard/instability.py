@@ -107,11 +107,15 @@ def _torch():
     if _TORCH is None:
         from .errors import require
 
-        _TORCH = require("torch", "torch")
+        torch = require("torch", "torch")
+        global _NUMPY_FLOATS
+        _NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
+        _TORCH = torch
     return _TORCH
 
 
 _TORCH = None
+_NUMPY_FLOATS: tuple = ()  # the torch dtypes numpy shares memory with, filled when torch is loaded
 
 
 def _machine_eps(dtype: Any) -> float:
@@ -167,6 +171,68 @@ def _tile(x: Any, k: int, batch: int) -> Any:
     if isinstance(x, (list, tuple)):
         return type(x)(_tile(val, k, batch) for val in x)
     return x
+
+
+def _leaves(x: Any, out: list) -> list:
+    """The torch/numpy leaves of ``x`` in :func:`_tile`'s traversal order, appended to ``out``."""
+    if _is_torch(x) or isinstance(x, np.ndarray):
+        out.append(x)
+    elif isinstance(x, dict):
+        for val in x.values():
+            _leaves(val, out)
+    elif isinstance(x, (list, tuple)):
+        for val in x:
+            _leaves(val, out)
+    return out
+
+
+class _TiledCond:
+    """The last tiled condition, reused while the caller passes the same, unchanged leaves.
+
+    A generator hands the same condition to every solver step, and repeating it costs more
+    than the rest of Stage 2's bookkeeping next to a small field. The copy is reused only if
+    every leaf is the same object with the same data pointer and version counter, its contents
+    (on the CPU, where writes through a numpy view bypass the counter) equal the ones tiled, and
+    the tiled copy itself is unmodified, so a reused copy always equals a fresh one. Only torch
+    leaves that track versions are cached (not numpy arrays, not inference tensors).
+    """
+
+    __slots__ = ("key", "marks", "tiled", "tiled_marks", "views")
+
+    def __init__(self):
+        self.key = None
+
+    def get(self, cond: Any, k: int, batch: int) -> Any:
+        if k == 1 or cond is None or isinstance(cond, (int, float, str)):
+            return cond
+        leaves = _leaves(cond, [])
+        if self.key == (k, batch, len(leaves)) and self._valid(leaves):
+            return self.tiled
+        self.key = None
+        tiled = _tile(cond, k, batch)
+        if not leaves or not all(_is_torch(x) and not x.is_inference() and not x.requires_grad for x in leaves):
+            return tiled
+        out = _leaves(tiled, [])
+        if any(x.is_inference() for x in out):  # tiled under inference_mode
+            return tiled
+        self.marks = [(x, x.data_ptr(), x._version) for x in leaves]
+        self.tiled_marks = [(y, y._version) for x, y in zip(leaves, out) if y is not x]
+        # (live numpy view of a CPU leaf, copy of what was tiled) for the content check
+        self.views = [(x.numpy(), x.numpy().copy()) for x, y in zip(leaves, out) if y is not x and x.device.type == "cpu"]
+        self.key, self.tiled = (k, batch, len(leaves)), tiled
+        return tiled
+
+    def _valid(self, leaves) -> bool:
+        for new, (old, ptr, version) in zip(leaves, self.marks):
+            if new is not old or new._version != version or new.data_ptr() != ptr:
+                return False
+        for y, version in self.tiled_marks:
+            if y._version != version:
+                return False
+        for view, saved in self.views:
+            if not (view == saved).all():
+                return False
+        return True
 
 
 def _detach(x: Any) -> Any:
@@ -259,6 +325,7 @@ class DirectionalSensitivity:
         self._torch_gens: dict = {}
         self._np_rng = np.random.default_rng(seed)
         self._pool: dict = {}
+        self._cond_cache = _TiledCond()
         self._resolved_backend = backend
         self._jvp_route = "jvp"  # becomes "jvp-math" or "vjp" once forward mode fails on this field
 
@@ -333,19 +400,20 @@ class DirectionalSensitivity:
             torch = _torch()
             if not _is_torch(z):
                 z = torch.as_tensor(np.asarray(z))
-            z = z.detach()
+            if z.requires_grad:
+                z = z.detach()
             if v is not None:
                 v = (v if _is_torch(v) else torch.as_tensor(np.asarray(v))).detach().to(z.device)
-            if z.device.type == "cpu" and z.dtype in (torch.float16, torch.float32, torch.float64):
+            if z.device.type == "cpu" and z.dtype in _NUMPY_FLOATS:
                 z = z.numpy()
-                v = None if v is None else v.cpu().numpy()
+                v = None if v is None else v.numpy()
         else:
             z = z.detach().cpu().numpy() if _is_torch(z) else np.asarray(z)
             if v is not None:
                 v = v.detach().cpu().numpy() if _is_torch(v) else np.asarray(v)
-        if z.ndim < 2 or any(s < 1 for s in z.shape):
+        if z.ndim < 2 or 0 in z.shape:
             raise InputValidationError(f"z must have shape (B, *latent_shape) with B >= 1; got {tuple(z.shape)}")
-        floating = np.issubdtype(z.dtype, np.floating) if isinstance(z, np.ndarray) else z.dtype.is_floating_point
+        floating = z.dtype.kind == "f" if isinstance(z, np.ndarray) else z.dtype.is_floating_point
         if not floating:
             raise InputValidationError(f"z must be a floating array; got dtype {z.dtype}")
         if v is not None and tuple(v.shape) != tuple(z.shape):
@@ -447,7 +515,7 @@ class DirectionalSensitivity:
 
     def _call(self, fn, zz, u, cond, k, batch, backend, detach=True):
         """One batched velocity call on k*B rows (zz in z's array type), errors wrapped for the Gate."""
-        uu, cc = _tile(u, k, batch), _tile(cond, k, batch)
+        uu, cc = _tile(u, k, batch), self._cond_cache.get(cond, k, batch)
         on_np = isinstance(zz, np.ndarray)
         arg = _torch().from_numpy(zz) if backend == "torch" and on_np else zz
         try:
@@ -459,10 +527,13 @@ class DirectionalSensitivity:
         if backend == "torch":
             if not _is_torch(out):
                 raise StageError(_STAGE, f"velocity_fn returned {type(out).__name__}; expected a torch tensor like z")
-            if detach:
-                out = out.detach()
             if on_np:
-                out = out.cpu().numpy()
+                try:  # a CPU tensor without grad: a view, no calls
+                    out = out.numpy()
+                except (RuntimeError, TypeError):
+                    out = out.detach().cpu().numpy()
+            elif detach:
+                out = out.detach()
         else:
             out = np.asarray(out)
         if tuple(out.shape) != tuple(zz.shape):
@@ -499,39 +570,56 @@ class DirectionalSensitivity:
         M, B = eps.shape[0], z.shape[0]
         bshape = (1, B) + (1,) * (z.ndim - 1)
         delta, bad_z = self._steps(method, z)
+        central = method == "central-diff"
+        k = 2 * M if central else (M if v is not None else M + 1)
         if isinstance(z, np.ndarray):
-            cat = np.concatenate
-            dot = lambda a, b: np.einsum("mbd,mbd->bm", a, b, dtype=np.float64)  # noqa: E731
+            # Next to a small field every array op counts: write the stacked batch in place
+            # (the same floats as z + eps*d and z - eps*d) and reduce in one float64 einsum.
             d = delta.astype(z.dtype).reshape(bshape)
-            scale = delta[:, None]
-        else:
-            torch = _torch()
-            cat = torch.cat
-            dot = lambda a, b: torch.einsum("mbd,mbd->bm", a.double(), b.double())  # noqa: E731
-            d64 = torch.from_numpy(delta).to(z.device)
-            d, scale = d64.to(z.dtype).reshape(bshape), d64[:, None]
+            zz = np.empty((k, B) + tuple(z.shape[1:]), dtype=z.dtype)
+            step = zz[:M] if v is not None or central else zz[1:]
+            np.multiply(eps, d, out=step)
+            if central:
+                np.subtract(z, step, out=zz[M:])
+            elif v is None:
+                zz[0] = z
+            np.add(z, step, out=step)
+            with np.errstate(all="ignore"), _no_grad(backend):
+                out = self._call(fn, zz.reshape((k * B,) + tuple(z.shape[1:])), u, cond, k, B, backend)
+                out = out.reshape(k, B, -1)
+                # never in place: out may be memory the field still owns
+                if central:
+                    diff = out[:M] - out[M:]
+                elif v is None:
+                    diff = out[1:] - out[:1]
+                else:
+                    diff = out - v.reshape(1, B, -1)
+                # The difference of two nearby floats is exact (Sterbenz), so only the dot product
+                # needs float64. A NaN/inf anywhere in an output makes its g NaN/inf (inf * 0 is NaN).
+                g = np.einsum("mbd,mbd->bm", diff, eps.reshape(M, B, -1), dtype=np.float64)
+                g /= (2.0 * delta if central else delta)[:, None]
+            return _result(g, bad_z, method, k, delta)
+        torch = _torch()
+        d64 = torch.from_numpy(delta).to(z.device)
+        d, scale = d64.to(z.dtype).reshape(bshape), d64[:, None]
         step = eps * d
-        if method == "central-diff":
-            zz, k = cat([z + step, z - step]), 2 * M
+        if central:
+            zz = torch.cat([z + step, z - step])
         elif v is None:
-            zz, k = cat([z[None], z + step]), M + 1
+            zz = torch.cat([z[None], z + step])
         else:
-            zz, k = z + step, M
-        with np.errstate(all="ignore"), _no_grad(backend):
+            zz = z + step
+        with _no_grad(backend):
             out = self._call(fn, zz.reshape((k * B,) + tuple(z.shape[1:])), u, cond, k, B, backend)
             out = out.reshape(k, B, -1)
-            if method == "central-diff":
+            if central:
                 diff, denom = out[:M] - out[M:], 2.0
             elif v is None:
                 diff, denom = out[1:] - out[:1], 1.0
             else:
                 diff, denom = out - v.reshape(1, B, -1), 1.0
-            # The difference of two nearby floats is exact (Sterbenz), so only the dot product
-            # needs float64. A NaN/inf anywhere in an output makes its g NaN/inf (inf * 0 is NaN).
-            g = dot(diff, eps.reshape(M, B, -1)) / (denom * scale)
-        if not isinstance(g, np.ndarray):
-            g = g.cpu().numpy()
-        return _result(g, bad_z, method, k, delta)
+            g = torch.einsum("mbd,mbd->bm", diff.double(), eps.reshape(M, B, -1).double()) / (denom * scale)
+        return _result(g.cpu().numpy(), bad_z, method, k, delta)
 
     def _jvp(self, fn, z, u, cond, eps) -> SensitivityResult:
         if self._jvp_route == "vjp":
@@ -664,10 +752,11 @@ class DirectionalSensitivity:
 def _no_grad(backend: str):
     """torch.no_grad() for a torch field (difference methods need no graph), else a no-op."""
     if backend == "torch":
-        return _torch().no_grad()
-    import contextlib
+        return _TORCH.no_grad() if _TORCH is not None else _torch().no_grad()
+    return _NULL_CTX
 
-    return contextlib.nullcontext()
+
+_NULL_CTX = __import__("contextlib").nullcontext()  # reusable: it holds no state
 
 
 def _result(g: np.ndarray, bad: np.ndarray, method: str, num_evals: int, delta) -> SensitivityResult:

@@ -595,3 +595,39 @@ def test_monitor_warm_up_moves_calibration_out_of_the_step():
     chosen = mon.warm_up(z, 0.3, cond)
     assert chosen in METHODS and len(mon.history) == 0
     assert mon.measure(z, 0.3, cond).method == chosen
+
+
+@pytest.mark.parametrize("change", ["in_place", "numpy_view", "new_object", "field_writes_cond"])
+def test_reused_condition_copy_never_goes_stale(change):
+    # The difference methods reuse the tiled condition across calls: every way of changing the
+    # condition between calls must give the same g as a fresh estimator (no cache).
+    gen = torch.Generator().manual_seed(4)
+    W = torch.randn(6, 6, generator=gen) / 3
+    seen = []
+
+    def field(z, u, c):
+        seen.append(c)
+        if change == "field_writes_cond":
+            c.mul_(2.0)  # a badly behaved field that writes into its input
+        return torch.tanh(z @ W.T) * c[:, :1] + c[:, 1:2]
+
+    z = torch.randn(2, 6, generator=gen)
+    cond = torch.randn(2, 2, generator=gen)
+    probes = torch.randn(4, 6, generator=gen)
+    ds = DirectionalSensitivity(field, 4, "central-diff")
+    for _ in range(3):
+        got = ds(z, 0.5, cond, probes=probes).g
+        want = DirectionalSensitivity(field, 4, "central-diff")(z, 0.5, cond.clone(), probes=probes).g
+        np.testing.assert_array_equal(got, want)
+        if change == "in_place":
+            cond.add_(1.0)
+        elif change == "numpy_view":
+            cond.numpy()[:] *= 1.5  # bypasses the version counter
+        elif change == "new_object":
+            cond = cond + 1.0
+    unchanged = DirectionalSensitivity(field, 4, "central-diff")
+    c0 = torch.randn(2, 2, generator=gen)
+    unchanged(z, 0.5, c0, probes=probes)
+    unchanged(z, 0.5, c0, probes=probes)
+    if change != "field_writes_cond":
+        assert seen[-1] is seen[-2]  # the unchanged condition's copy was reused
