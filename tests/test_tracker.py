@@ -14,7 +14,7 @@ pytest.importorskip("proxsuite")
 
 from examples.tracker import reference as R  # noqa: E402
 from examples.tracker import sim  # noqa: E402
-from examples.tracker.tracker import Tracker, _clamp_to_polygon, track  # noqa: E402
+from examples.tracker.tracker import Tracker, _clamp_to_polygon, _limit_lean, track  # noqa: E402
 from flowguard.errors import InputValidationError  # noqa: E402
 
 MOTIONS = Path(os.environ.get("FLOWGUARD_MOTIONS", Path(__file__).resolve().parents[1].parent / "shared" / "motions"))
@@ -92,6 +92,39 @@ def test_clamp_to_polygon():
     assert np.allclose(_clamp_to_polygon(np.array([2.0, 0.5]), sq, 0.1), [edge, 0.5])
     seg = np.array([[0, 0], [1, 0]], dtype=float)  # degenerate support: an edge
     assert np.allclose(_clamp_to_polygon(np.array([0.5, 1.0]), seg, 0.1), [0.5, 0.0])
+
+
+def test_limit_lean_tilts_back_to_the_cap():
+    R = pin.rpy.rpyToMatrix(0.0, np.radians(60.0), np.radians(40.0))  # 60 deg forward, yawed
+    out = _limit_lean(R, np.radians(30.0))
+    assert np.allclose(out.T @ out, np.eye(3), atol=1e-12)
+    assert np.degrees(np.arccos(out[2, 2])) == pytest.approx(30.0, abs=1e-9)
+    # The tilt back is about a horizontal axis: the heading of the z axis is kept.
+    assert np.arctan2(out[1, 2], out[0, 2]) == pytest.approx(np.arctan2(R[1, 2], R[0, 2]), abs=1e-9)
+    small = pin.rpy.rpyToMatrix(0.1, 0.2, 1.0)
+    assert np.array_equal(_limit_lean(small, np.radians(30.0)), small)
+
+
+def test_capture_point_law_asks_for_a_cop_inside_the_feet():
+    tr = Tracker()
+    ref = R.nominal_reference(0.1)
+    tr.reset({k: ref[k][0] for k in ("root_pos", "root_quat_wxyz", "joint_pos")})
+    q = sim.mj_to_pin_q(tr.mj_data.qpos)
+    pm, pd = tr.pin_model, tr.pin_model.createData()
+    pin.framesForwardKinematics(pm, pd, q)
+    pts = np.vstack([(pd.oMf[f].rotation @ sim.SOLE_POINTS.T).T + pd.oMf[f].translation for f in tr.foot_ids])
+    active = np.ones(8, bool)
+    c = pin.centerOfMass(pm, pd, q)
+    omega2 = 9.81 / (c[2] - pts[:, 2].min())
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        v = np.zeros(35)
+        v[:3] = rng.normal(scale=0.5, size=3)  # pelvis pushed: capture point anywhere
+        target = c + np.array([*rng.normal(scale=0.3, size=2), 0.0])  # target far outside, too
+        acc = tr._dcm_law(q, v, target, np.zeros(3), pts, active)
+        cop = c[:2] - acc / omega2
+        assert np.all(np.isfinite(acc))
+        assert _clamp_to_polygon(cop, pts[:, :2], 0.0) == pytest.approx(cop, abs=1e-9)  # inside the soles
 
 
 def test_streaming_interface_rejects_bad_frames():

@@ -33,6 +33,7 @@ MU = 0.6  # friction used by the QP (MuJoCo floor: 1.0), margin for the pyramid
 F_MAX = 800.0  # N per sole corner
 TAU_MARGIN = 0.95
 LIMIT_HORIZON = 0.1  # s
+W_SOFT_CONTACT = 1e4  # weight of the contact-foot accelerations when the hard QP is infeasible
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,8 @@ class WholeBodyQP:
             rows_w.append(np.broadcast_to(w, (A_a.shape[0],)))
 
         ddc = g.kp_com * (target.com - com) + g.kd_com * (target.vcom - vcom)
+        if target.com_acc is not None:
+            ddc[:2] = target.com_acc  # capture-point law from the tracker (CoP-feasible)
         task(Jcom, ddc - com_drift, np.array([g.w_com, g.w_com, g.w_com_z]))
 
         # Pelvis and torso orientation: tracking the torso too lets the hips carry the
@@ -241,22 +244,35 @@ class WholeBodyQP:
         lo = np.concatenate([-self.tau_max - tau0, l_fr, l_q])
         up = np.concatenate([self.tau_max - tau0, u_fr, u_q])
 
+        x, ok = self._solve_qp(H, c, Aeq, beq, C, lo, up)
+        if not ok:
+            # Infeasible (typically joint-limit braking or the foot-flattening term fighting
+            # the torque limits): keep the floating-base dynamics, friction and torque limits
+            # hard, move the contact-foot accelerations into the cost and drop the joint-limit rows.
+            Ac, bc = Aeq[6:], beq[6:]
+            H2 = H + W_SOFT_CONTACT * Ac.T @ Ac
+            c2 = c - W_SOFT_CONTACT * Ac.T @ bc
+            n_ineq = C_tau.shape[0] + C_fr.shape[0]
+            x, ok = self._solve_qp(H2, c2, Aeq[:6], beq[:6], C[:n_ineq], lo[:n_ineq], up[:n_ineq])
+        a, f = x[:nv], x[nv:]
+        self.last = {"ddc": ddc, "com_acc": Jcom @ a + com_drift}  # for diagnostics
+        tau = C_tau[:, :] @ x + tau0
+        return a, tau, f, bool(ok)
+
+    def _solve_qp(self, H, c, Aeq, beq, C, lo, up):
         from proxsuite import proxqp
 
-        qp = proxqp.dense.QP(nx, 18, C.shape[0])
+        qp = proxqp.dense.QP(H.shape[0], Aeq.shape[0], C.shape[0])
         qp.settings.eps_abs = 1e-6
         qp.settings.max_iter = 300  # a stuck solve counts as a failure instead of stalling the loop
         qp.settings.verbose = False
         qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
         qp.init(H, c, Aeq, beq, C, lo, up)
         qp.solve()
-        ok = qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED and np.all(np.isfinite(qp.results.x))
-        x = qp.results.x
         self.last_status = qp.results.info.status
-        a, f = x[:nv], x[nv:]
-        self.last = {"ddc": ddc, "com_acc": Jcom @ a + com_drift}  # for diagnostics
-        tau = C_tau[:, :] @ x + tau0
-        return a, tau, f, bool(ok)
+        x = qp.results.x
+        ok = qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED and np.all(np.isfinite(x))
+        return x, bool(ok)
 
 
 @dataclass(frozen=True)
@@ -272,6 +288,8 @@ class Target:
         contact: (2,) bool, left/right foot in contact.
         points: (8,) bool, sole corners (left 4, right 4) touching the floor; only these
             may carry force.
+        com_acc: (2,) horizontal CoM acceleration (m/s^2) to track instead of the PD on
+            ``com``/``vcom`` (the tracker's capture-point law); None: PD.
     """
 
     q: np.ndarray
@@ -285,3 +303,4 @@ class Target:
     foot_vel: np.ndarray
     contact: np.ndarray
     points: np.ndarray
+    com_acc: np.ndarray | None = None

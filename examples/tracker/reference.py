@@ -6,7 +6,6 @@ root_quat_wxyz (T, 4), fps`` (the ``/work/shared/motions`` npz layout).
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -17,19 +16,6 @@ from . import sim
 
 CONTROL_FPS = 50.0
 
-# Unitree-style standing pose with bent knees, used when g1_limits/g1_29dof.toml has
-# no nominal pose: the init_state of HybridRobotics/whole_body_tracking's G1 config
-# (hip_pitch -0.312, knee 0.669, ankle_pitch -0.363, shoulder_pitch 0.2,
-# shoulder_roll +-0.2, elbow 0.6 rad), quoted from memory, not downloaded.
-_DEFAULT_POSE = {
-    "left_hip_pitch_joint": -0.312, "right_hip_pitch_joint": -0.312,
-    "left_knee_joint": 0.669, "right_knee_joint": 0.669,
-    "left_ankle_pitch_joint": -0.363, "right_ankle_pitch_joint": -0.363,
-    "left_shoulder_pitch_joint": 0.2, "right_shoulder_pitch_joint": 0.2,
-    "left_shoulder_roll_joint": 0.2, "right_shoulder_roll_joint": -0.2,
-    "left_elbow_joint": 0.6, "right_elbow_joint": 0.6,
-}
-LIMITS_TOML = Path(__file__).resolve().parents[2] / "g1_limits" / "g1_29dof.toml"
 
 
 def validate(ref: dict) -> dict:
@@ -136,17 +122,13 @@ def frame_to_pin_q(root_pos, root_quat_wxyz, joint_pos) -> np.ndarray:
 
 
 def nominal_joint_pos() -> np.ndarray:
-    """(29,) nominal standing pose: the ``nominal`` of each ``[[joint]]`` in
-    g1_limits/g1_29dof.toml when present, else :data:`_DEFAULT_POSE`."""
-    names = sim.joint_names()
-    pose = dict(_DEFAULT_POSE)
-    if LIMITS_TOML.exists():
-        with open(LIMITS_TOML, "rb") as f:
-            joints = tomllib.load(f).get("joint", [])
-        table = {j["name"]: float(j["nominal"]) for j in joints if "name" in j and "nominal" in j}
-        if set(table) >= set(names):
-            pose = table
-    return np.array([pose.get(n, 0.0) for n in names])
+    """(29,) nominal standing pose of :meth:`flowguard.RobotSpec.g1` (g1_limits/g1_29dof.toml),
+    in the simulator's joint order."""
+    from flowguard.robot import RobotSpec
+
+    spec = RobotSpec.g1()
+    pose = dict(zip(spec.joint_names, np.asarray(spec.nominal_q, dtype=float)))
+    return np.array([pose[n] for n in sim.joint_names()])
 
 
 def nominal_reference(seconds: float, fps: float = CONTROL_FPS) -> dict:

@@ -28,6 +28,12 @@ LANDING_HEIGHT = 0.04  # m, a reference-contact foot this close to the floor is 
 LIFT_MARGIN = 0.01  # m, capture point must be this far inside the support before a foot lifts
 POLYGON_MARGIN = 0.04  # m, CoM target kept this far inside the support polygon
 SOLE_CENTER = np.array([0.035, 0.0, -0.035])
+COP_MARGIN = 0.02  # m, the CoP the CoM law asks for stays this far inside the contact polygon
+K_DCM = 4.0  # 1/s, convergence rate of the capture point (DCM) to its target
+OFFSET_RATE = 0.3  # m/s, fastest drift of the reference-to-robot xy offset
+SWING_SPEED = 1.0  # m/s, fastest swing-foot target; a foot held down then released catches up at this speed
+MAX_TORSO_LEAN = np.radians(20.0)  # rad, torso targets tilted further are tilted back (waist pitch is 35 N m)
+PELVIS_MIN_HEIGHT = 0.5  # m, reference squats below this raise the CoM target by the deficit
 
 
 @dataclass(frozen=True)
@@ -111,7 +117,8 @@ class Tracker:
         self.mujoco.mj_forward(self.mj_model, d)
         self.frame = -1
         self.prev_ref = None
-        self.offset_xy = np.zeros(2)
+        self.offset_xy = None
+        self.swing_cmd = [None, None]
         self.tau_ff = np.zeros(29)
         self.plan = None
         self.fallen = False
@@ -237,14 +244,32 @@ class Tracker:
             poly = pts[np.repeat(sup_feet, 4), :2]
             if not (_inside(cp, poly, LIFT_MARGIN) and _inside(com_act[:2], poly, LIFT_MARGIN)):
                 contact |= lifting
-        if contact.any():
-            act_c = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(act_feet, contact) if c], axis=0)
-            ref_cc = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(info["feet"], contact) if c], axis=0)
-            self.offset_xy = act_c - ref_cc
+        # Reference-to-robot offset from the feet both stand on (a foot the reference has already
+        # moved but the robot still holds down would drag the whole reference with it), rate
+        # limited so that a change of the stance set does not make every target jump.
+        basis = stance if stance.any() else contact
+        if basis.any():
+            act_c = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(act_feet, basis) if c], axis=0)
+            ref_cc = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(info["feet"], basis) if c], axis=0)
+            want = act_c - ref_cc
+            if self.offset_xy is None:
+                self.offset_xy = want
+            else:
+                step = want - self.offset_xy
+                cap = OFFSET_RATE * self.qp_every * sim.PHYSICS_DT
+                self.offset_xy = self.offset_xy + step * min(1.0, cap / max(np.linalg.norm(step), 1e-12))
+        if self.offset_xy is None:
+            self.offset_xy = np.zeros(2)
         off = np.array([*self.offset_xy, 0.0])
         q_t = info["q"].copy()
         q_t[7:] = prev["q"][7:] + u * (info["q"][7:] - prev["q"][7:])
         com = prev["com"] + u * (info["com"] - prev["com"]) + off
+        # Deep squats: keep the pelvis above PELVIS_MIN_HEIGHT (the CoM target rises by the deficit).
+        deficit = PELVIS_MIN_HEIGHT - float(prev["q"][2] + u * (info["q"][2] - prev["q"][2]))
+        vcom_t = info["vcom"].copy()
+        if deficit > 0.0:
+            com[2] += deficit
+            vcom_t[2] = max(vcom_t[2], 0.0)  # the clamped target does not descend
         active = touching & np.repeat(contact, 4)
         if contact.any() and not active.any():
             active = np.repeat(contact, 4)
@@ -252,6 +277,9 @@ class Tracker:
             com[:2] = _clamp_to_polygon(com[:2], pts[np.repeat(sup_feet, 4), :2], POLYGON_MARGIN)
         elif contact.any():
             com[:2] = _clamp_to_polygon(com[:2], pts[active, :2], POLYGON_MARGIN)
+        com_acc = None
+        if contact.any():
+            com_acc = self._dcm_law(q, v, com, vcom_t, pts, active)
         foot_pos = np.array([f.translation + off for f in info["feet"]])
         foot_rot = np.array([f.rotation for f in info["feet"]])
         floor_z = -SOLE_CENTER[2] - 0.003  # foot-frame height of a flat foot pressed on the floor
@@ -261,14 +289,50 @@ class Tracker:
                 foot_rot[k] = pin.rpy.rpyToMatrix(0.0, 0.0, yaw)
                 foot_pos[k, 2] = floor_z
             foot_pos[k, 2] = max(foot_pos[k, 2], floor_z)
+        foot_vel = info["vfeet"].copy()
+        dt = self.qp_every * sim.PHYSICS_DT
+        for k in range(2):
+            if contact[k]:
+                self.swing_cmd[k] = None
+                continue
+            # A swing foot starts from where it is and moves toward the reference at most
+            # SWING_SPEED: a foot released late must not be yanked to a reference far ahead.
+            cmd = act_feet[k].translation.copy() if self.swing_cmd[k] is None else self.swing_cmd[k]
+            step = foot_pos[k] - cmd
+            n = np.linalg.norm(step)
+            new_cmd = cmd + step * min(1.0, SWING_SPEED * dt / max(n, 1e-12))
+            foot_vel[k] = (new_cmd - cmd) / dt
+            self.swing_cmd[k] = new_cmd
+            foot_pos[k] = new_cmd
         target = Target(
-            q=q_t, v=info["v"], com=com, vcom=info["vcom"],
+            q=q_t, v=info["v"], com=com, vcom=vcom_t,
             pelvis_rot=pin.Quaternion(info["q"][3:7]).normalized().toRotationMatrix(),
-            torso_rot=info["torso_rot"],
+            torso_rot=_limit_lean(info["torso_rot"], MAX_TORSO_LEAN),
             foot_pos=foot_pos, foot_rot=foot_rot,
-            foot_vel=info["vfeet"], contact=contact, points=active,
+            foot_vel=foot_vel, contact=contact, points=active, com_acc=com_acc,
         )
         return target, contact
+
+    def _dcm_law(self, q, v, com_t, vcom_t, pts, active) -> np.ndarray:
+        """Horizontal CoM acceleration (2,) m/s^2 from a capture-point (DCM) law.
+
+        ``xi = c + c_dot / omega`` is driven to the target's capture point by asking for
+        the CoP ``p = xi + (K_DCM / omega) (xi - xi_t)``; ``p`` is clamped COP_MARGIN inside
+        the contact polygon, and the CoM acceleration that CoP produces, ``omega^2 (c - p)``,
+        is what the QP tracks. A PD on the CoM asks for CoPs far outside a 6 cm wide foot
+        for a few cm of error; this law never asks for more than the feet can give.
+        """
+        pin, m, d = self.pin, self.pin_model, self.qp.data
+        c = pin.centerOfMass(m, d, q, v).copy()
+        dc = d.vcom[0].copy()
+        omega = np.sqrt(9.81 / max(c[2] - pts[:, 2].min(), 0.3))
+        xi = c[:2] + dc[:2] / omega
+        xi_t = com_t[:2] + vcom_t[:2] / omega
+        poly = pts[active, :2]
+        xi_t = _clamp_to_polygon(xi_t, poly, POLYGON_MARGIN)
+        p = xi + (K_DCM / omega) * (xi - xi_t)
+        p = _clamp_to_polygon(p, poly, COP_MARGIN)
+        return omega**2 * (c[:2] - p)
 
     def _state(self, sat, fails, contact) -> TrackerState:
         d = self.mj_data
@@ -276,6 +340,21 @@ class Tracker:
             q=d.qpos.copy(), qvel=d.qvel.copy(), frame=self.frame, fallen=bool(self.fallen),
             saturation=float(sat), qp_failures=int(fails), contact=contact.copy(),
         )
+
+
+def _limit_lean(R: np.ndarray, max_lean: float) -> np.ndarray:
+    """Tilt a rotation (3, 3) back toward upright so its z axis is at most ``max_lean`` (rad) from vertical."""
+    z = R[:, 2]
+    lean = float(np.arccos(np.clip(z[2], -1.0, 1.0)))
+    if lean <= max_lean:
+        return R
+    axis = np.cross(z, [0.0, 0.0, 1.0])
+    n = np.linalg.norm(axis)
+    if n < 1e-9:
+        return R
+    import pinocchio as pin
+
+    return pin.exp3(axis / n * (lean - max_lean)) @ R
 
 
 def _inside(p: np.ndarray, pts: np.ndarray, margin: float) -> bool:
