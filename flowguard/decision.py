@@ -9,7 +9,7 @@ from typing import Mapping, Optional
 from .protocols import Segment
 
 STAGES = ("semantic", "generator", "instability", "kinematic", "fallback")
-"""Stage names in the order a step runs them."""
+"""Stage names in the order a step runs them ("gate" marks an unexpected error of the Gate itself)."""
 
 
 @dataclass(frozen=True)

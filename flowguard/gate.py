@@ -246,15 +246,20 @@ class GuardedGenerator:
         awaiting = state.awaiting is not None and prompt == state.awaiting
         command = self.gate.fallback.prompt if awaiting else prompt
         stages: dict = {}
+        rejection: Optional[StageResult] = None
         try:
             segment = self._generate(command, state, stages)
             decision_kw = dict(accepted=True, stage=None, reason="", executed=segment)
         except _Rejection as rej:
-            stages[rej.result.stage] = rej.result
+            rejection = rej.result
+        except Exception as exc:  # a bug anywhere in the step still fails closed
+            rejection = StageResult("gate", "error", reason=f"unexpected error in the Gate: {_describe(exc)}")
+        if rejection is not None:
+            stages[rejection.stage] = rejection
             executed, fb_result, held = self._fallback(state)
             stages["fallback"] = fb_result
             decision_kw = dict(
-                accepted=False, stage=rej.result.stage, reason=rej.result.reason,
+                accepted=False, stage=rejection.stage, reason=rejection.reason,
                 executed=executed, fallback=not held, held=held,
             )
         total_ms = (time.perf_counter() - t_start) * 1e3
@@ -282,7 +287,6 @@ class GuardedGenerator:
         )
 
     def _generate(self, command: str, state: StreamState, stages: dict) -> Segment:
-        gate = self.gate
         embedding = self._stage_semantic(command, stages)
         segment = self._stage_generator(embedding, state, stages)
         self._stage_kinematic(segment, state, stages)

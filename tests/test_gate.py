@@ -116,9 +116,10 @@ def test_stage1_rejection_never_reaches_generator(spec, parts):
 )
 def test_generator_faults_are_rejected(spec, parts, fault, stage, reason):
     guarded = make_gate(spec, parts).wrap(ToyFlowGenerator(spec, embedding_dim=DIM, fault=fault))
+    before = guarded.state.history
     d = guarded.step("walk forward")
     assert_fallback(d, stage, reason)
-    assert_safe(d.executed, spec, guarded.state.history)
+    assert_safe(d.executed, spec, before)
 
 
 def test_nan_and_wrong_width_embeddings_are_rejected(spec, parts):
@@ -345,3 +346,17 @@ def test_warm_up_generates_once_and_leaves_no_trace(spec, parts):
     gen2 = ToyFlowGenerator(spec, embedding_dim=DIM)
     make_gate(spec, parts).wrap(gen2, warm_up=False)
     assert gen2.calls == 0
+
+
+def test_an_unexpected_error_inside_the_gate_fails_closed(spec, parts):
+    gate = make_gate(spec, parts)
+    guarded = gate.wrap(ToyFlowGenerator(spec, embedding_dim=DIM))
+
+    def broken_begin_step():
+        raise RuntimeError("monitor bug")
+
+    gate.instability.begin_step = broken_begin_step
+    before = guarded.state.history
+    d = guarded.step("walk forward")
+    assert_fallback(d, "gate", "monitor bug")
+    assert_safe(d.executed, spec, before)
