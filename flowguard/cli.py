@@ -1,4 +1,4 @@
-"""The ``flowguard`` command: calibrate | score | demo | replay.
+"""The ``flowguard`` command: calibrate | score | demo | replay | evaluate.
 
 Each subcommand lives in ``flowguard/commands/<name>.py`` with ``add_parser(sub)``
 and ``run(args) -> int``. Exit codes: 0 success, 2 usage or input error (one-line
@@ -13,7 +13,7 @@ import sys
 
 from .errors import FlowguardError
 
-COMMANDS = ("calibrate", "score", "demo", "replay")
+COMMANDS = ("calibrate", "score", "demo", "replay", "evaluate")
 
 
 def build_parser() -> argparse.ArgumentParser:

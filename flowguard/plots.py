@@ -202,3 +202,58 @@ def plot_physics_graphs(series, fps, path, title="Generator physics over a rollo
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
+
+
+# --- closed-loop evaluation (flowguard evaluate) -------------------------------------------
+def plot_instability_quintiles(quintiles, path, title="Tracking MPJPE per shared R quintile") -> Path:
+    """Mean window MPJPE per shared absolute R quintile, one bar per group, counts on top
+    (the SafeFlow paper's Fig. 5).
+
+    Args:
+        quintiles: :func:`flowguard.metrics.shared_quintiles` output (``group, bin, lo, hi, mean, count``).
+        path: PNG to write.
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    groups = list(dict.fromkeys(quintiles["group"]))
+    bins = sorted(set(int(b) for b in quintiles["bin"]))
+    width = 0.8 / max(len(groups), 1)
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for i, g in enumerate(groups):
+        d = quintiles[quintiles["group"] == g].set_index("bin").reindex(bins)
+        x = np.arange(len(bins)) + (i - (len(groups) - 1) / 2) * width
+        bars = ax.bar(x, d["mean"].fillna(0.0), width, label=g)
+        for b, n in zip(bars, d["count"].fillna(0).astype(int)):
+            ax.annotate(f"n={n}", (b.get_x() + b.get_width() / 2, b.get_height()), ha="center", va="bottom", fontsize=7)
+    first = quintiles[quintiles["group"] == groups[0]].set_index("bin").reindex(bins)
+    ax.set_xticks(np.arange(len(bins)))
+    ax.set_xticklabels([f"Q{b + 1}\n[{lo:.2g}, {hi:.2g}]" for b, lo, hi in zip(bins, first["lo"], first["hi"])], fontsize=8)
+    ax.set_xlabel("shared absolute R quintile (R range)")
+    ax.set_ylabel("mean window MPJPE (mm)")
+    ax.legend()
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    path = _out(path)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def plot_results_table(df, path, title="", float_fmt="{:.2f}") -> Path:
+    """A DataFrame rendered as a table image (the evaluation tables as PNG)."""
+    plt = _pyplot()
+    cells = [[(float_fmt.format(v) if isinstance(v, float) else str(v)) for v in row] for row in df.itertuples(index=False)]
+    fig, ax = plt.subplots(figsize=(min(2 + 1.3 * len(df.columns), 22), 0.9 + 0.32 * (len(df) + 1)))
+    ax.axis("off")
+    table = ax.table(cellText=cells, colLabels=[str(c) for c in df.columns], loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(7)
+    table.scale(1, 1.3)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = _out(path)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
