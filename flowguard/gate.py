@@ -21,11 +21,12 @@ purpose, and each decision record says so.
 from __future__ import annotations
 
 import concurrent.futures
+import os
 import time
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Iterable, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Mapping, Optional, Union
 
 import numpy as np
 
@@ -107,7 +108,7 @@ class Gate:
         self.generator_spec: Optional[dict] = None
 
     @classmethod
-    def from_config(cls, config: Union[str, "os.PathLike", Mapping[str, Any]]) -> "Gate":
+    def from_config(cls, config: Union[str, os.PathLike, Mapping[str, Any]]) -> "Gate":
         """Build a Gate from a TOML file or a dict (see :mod:`flowguard.config`)."""
         from .config import build_gate
 

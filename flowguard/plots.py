@@ -19,9 +19,15 @@ def _pyplot():
     return plt
 
 
-def _out(path) -> Path:
+def _save(fig, path, dpi: int) -> Path:
+    """Lay out ``fig``, write it as a PNG at ``path`` (parents created), close it."""
+    import matplotlib.pyplot as plt
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
     return path
 
 
@@ -48,11 +54,7 @@ def plot_score_distributions(scores_by_set, thresholds, path, title="Stage 1 sco
     ax.set_ylabel("density")
     ax.set_title(title)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = _out(path)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return _save(fig, path, dpi=120)
 
 
 def plot_roc_curves(curves, path, title="Stage 1 ROC (OOD = positive)") -> Path:
@@ -72,11 +74,7 @@ def plot_roc_curves(curves, path, title="Stage 1 ROC (OOD = positive)") -> Path:
     ax.set_ylabel("OOD rejected (TPR)")
     ax.set_title(title)
     ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    out = _out(path)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return _save(fig, path, dpi=120)
 
 
 def decision_timeline(records, path, title: str = "flowguard streaming session"):
@@ -138,11 +136,7 @@ def decision_timeline(records, path, title: str = "flowguard streaming session")
     ax.set_ylim(-0.5, 1.6)
     ax.set_xlabel("session time (s)")
     axes[0].set_title(title)
-    fig.tight_layout()
-    out = _out(path)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, path, dpi=110)
 
 
 # --- reference generator (examples/safeflow) ----------------------------------
@@ -169,11 +163,7 @@ def plot_safeflow_loss_curves(curves, path, title="SafeFlow training") -> Path:
         ax.set_xlabel("step")
         ax.legend(fontsize=7)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = _out(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=90)
 
 
 def plot_physics_graphs(series, fps, path, title="Generator physics over a rollout") -> Path:
@@ -197,11 +187,7 @@ def plot_physics_graphs(series, fps, path, title="Generator physics over a rollo
     axes[1].set_xlabel("time (s)")
     axes[0].legend(fontsize=7)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = _out(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=80)
 
 
 # --- closed-loop evaluation (flowguard evaluate) -------------------------------------------
@@ -233,11 +219,7 @@ def plot_instability_quintiles(quintiles, path, title="Tracking MPJPE per shared
     ax.set_ylabel("mean window MPJPE (mm)")
     ax.legend()
     ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    path = _out(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=80)
 
 
 def plot_results_table(df, path, title="", float_fmt="{:.2f}") -> Path:
@@ -252,8 +234,4 @@ def plot_results_table(df, path, title="", float_fmt="{:.2f}") -> Path:
     table.scale(1, 1.3)
     if title:
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = _out(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=80)
