@@ -46,7 +46,8 @@ def load_pretrained(variant: str = "reflow", device: str = "cpu", num_threads: O
         from .guidance import GuidanceConfig
 
         g = replace(GuidanceConfig(), clamp=float(ck["guidance_clamp"]))
-        kwargs["guidance"] = replace(g, lam_col=float(ck["lam_col"])) if "lam_col" in ck else g
+        g = replace(g, lam_col=float(ck["lam_col"])) if "lam_col" in ck else g
+        kwargs["guidance"] = replace(g, col_buffer=float(ck["col_buffer"])) if "col_buffer" in ck else g
     gen = SafeFlowGenerator(model, variant, num_threads=num_threads, **kwargs)
     gen.prompts = tuple(ck.get("prompts", ()))
     return gen

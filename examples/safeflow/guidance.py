@@ -14,9 +14,27 @@ the per-element clamp of alpha(u) grad is 1.0 instead of 0.2 (our latent is norm
 variance per element, and alpha >= 500 makes the clamp bind almost everywhere, so it sets the
 step: 0.2 cut joint-limit violations by only ~20 %), and the cost is evaluated at the one-step
 endpoint estimate z + (1 - u) v rather than at the noisy z_u (``GuidanceConfig.endpoint``);
-``GuidanceConfig(clamp=0.2, endpoint=False)`` is the paper's literal setting. With the clamped,
-sign-like step, lambda_col = 0.01 leaves the collision barrier little say; ``--lam-col 100`` in
-train.py halves the teacher's self-collision frames but its reflow student collided more.
+``GuidanceConfig(clamp=0.2, endpoint=False)`` is the paper's literal setting.
+
+Self-collision (measured on 610 histories from closed-loop reflow rollouts of the validation
+prompts, one guided NFE-10 step each). With the paper's lambda_col = 0.01 the collision
+gradient on colliding rows is ~1e-4 against ~8e-2 for the smoothness term (~800x smaller; a
+violating pair costs only pen^2 ~ 1e-3 m^2, the smoothness term ~1), and its cosine with the
+total gradient is about -0.08: the clamped, sign-like step is set by smoothness/CoM terms that
+favour holding the current (crouched, hand-at-pelvis) pose, so guidance slightly pushes *into*
+collision and the guided rollouts collide more than Flow. ~90 % of colliding frames continue a
+history that already collides; the paper's barrier is zero until the screen flags the pair, so it
+acts only once contact exists. Collision-aware teacher (``train.py --lam-col 100 --col-buffer
+0.02``; the values are stored in the checkpoint and applied by ``load_pretrained``, the dataclass
+defaults stay the paper's): lambda_col = 100 brings the collision gradient to ~10x the
+smoothness one where it is active (one-step SC 6.1 % -> 3.4 %) and ``col_buffer`` = 0.02 m of
+extra barrier clearance lets it act before contact (collision-free histories then never gave a
+colliding segment: 0.28 % -> 0.00 %); its closed-loop SC is 1.5 % (0.37x Flow). The NFE-1
+student does not copy the escape itself (from already-colliding histories it still collides on
+~93 % of frames vs ~55 % for the teacher); distilling on dataset windows plus the previous
+student's rollout histories, with screened pairs (reflow.py, "reflow on screened guided pairs"),
+it avoids entering collisions (SC 0.38x Flow) but its JV rose (0.40x vs 0.31x), so the shipped
+checkpoint is still the lambda_col = 0.01 one (see the readme note).
 """
 
 from __future__ import annotations
@@ -41,8 +59,8 @@ class GuidanceConfig:
     """The paper's weights and schedule (SafeFlow, Implementation Details)."""
 
     lam_lim: float = 1.0
-    # The paper's 0.01 is kept. 100 halves the guided teacher's self-collision frames, but the
-    # reflow student distilled from that teacher collided more (SC 2.6x Flow), so it is not shipped.
+    # The paper's 0.01 (also the shipped checkpoint's). At 0.01 the collision gradient is ~800x
+    # smaller than the smoothness one and loses the clamp; train.py --lam-col 100 (module docstring).
     lam_col: float = 0.01
     lam_sm: float = 0.1
     lam_stab: float = 1.0
@@ -55,6 +73,9 @@ class GuidanceConfig:
     # removed only ~20 % of joint-limit violations, 1.0 removed them on the validation prompts.
     clamp: float = 1.0
     endpoint: bool = True  # evaluate C at the one-step estimate z + (1 - u) v instead of at z_u
+    # Extra clearance (m) of the collision barrier on top of the sphere file's margin; 0 is the
+    # paper's barrier, which is zero (no gradient) until the screen already flags the pair.
+    col_buffer: float = 0.0
 
     def alpha(self, u: float) -> float:
         return self.alpha_start + (self.alpha_end - self.alpha_start) * float(u)
@@ -112,7 +133,7 @@ class PhysicsCost(nn.Module):
         centres = self.kin.points(R[:, n_hist:], p[:, n_hist:], self.s_link, self.s_off)
         a, b = self.pairs[:, 0], self.pairs[:, 1]
         d = (centres[..., a, :] - centres[..., b, :]).norm(dim=-1)
-        col = (torch.relu(self.s_rad[a] + self.s_rad[b] + self.margin - d) ** 2).sum((1, 2))
+        col = (torch.relu(self.s_rad[a] + self.s_rad[b] + self.margin + self.cfg.col_buffer - d) ** 2).sum((1, 2))
         dq, d2q = q.diff(dim=1)[:, n_hist - 1:], q.diff(n=2, dim=1)[:, n_hist - 2:]
         sm = (dq ** 2).sum((1, 2)) + self.cfg.beta_q * (d2q ** 2).sum((1, 2))
         dc, d2c = c.diff(dim=1)[:, n_hist - 1:], c.diff(n=2, dim=1)[:, n_hist - 2:]

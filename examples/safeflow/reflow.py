@@ -35,3 +35,57 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5) -> torch.Tensor:
     u = torch.where(torch.rand(B) < u0_frac, torch.zeros_like(u), u)
     zu = u[:, None] * z1 + (1 - u[:, None]) * z0
     return ((net(zu, u, hist, text) - (z1 - z0)) ** 2).mean()
+
+
+def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, frames: int = 400,
+                       seed: int = 0) -> dict:
+    """Teacher conditions from closed-loop rollouts of ``model``'s current reflow student.
+
+    Dataset windows almost never self-collide, so pairs drawn only from them teach the student
+    nothing about leaving the slowly drifting, hand-in-pelvis poses its own rollouts reach; these
+    histories (the student's visited states, DAgger-style) are where the guided teacher's
+    collision barrier acts. ``embeddings`` (P, 384) are training prompts; returns ``n`` rows in
+    the layout of :func:`teacher_pairs`'s ``cond`` with the teacher's CFG 5 -> 3.
+    """
+    from flowguard.protocols import Segment
+
+    from .generator import SafeFlowGenerator
+    from .rollout import stream
+
+    gen = SafeFlowGenerator(model, "reflow", num_threads=None)
+    rng = np.random.default_rng(seed)
+    rows = []
+    while len(rows) < n:
+        e = embeddings[rng.integers(len(embeddings))]
+        seg = stream(gen, e, frames, seed=int(rng.integers(1 << 30)))
+        for s in range(2, frames - 8, 8):
+            h = Segment(seg.joint_pos[s - 2:s], seg.root_pos[s - 2:s], seg.root_quat_wxyz[s - 2:s], seg.fps)
+            rows.append(gen.make_cond(h, e))
+    rows = rows[:n]
+    cond = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
+    cond["cfg"] = torch.tensor([[5.0, 3.0]]).expand(n, 2).clone()
+    return cond
+
+
+def screen_pairs(model: SafeFlowModel, cond: dict, z1: torch.Tensor, screen) -> torch.Tensor:
+    """Boolean mask (N,) of the teacher samples to distil ("reflow on screened guided pairs").
+
+    A sample is kept when its decoded 8 frames pass ``screen`` (a flowguard.KinematicScreen:
+    joint position/velocity/acceleration limits and sphere self-collision, differences against
+    the two executed history frames), or when the history itself already fails the screen: the
+    teacher cannot always leave a collision within 8 frames, and dropping those rows would leave
+    the student with no target exactly where recovery matters (measured: it then got worse).
+    """
+    from .features import decode
+
+    keep = torch.zeros(len(z1), dtype=torch.bool)
+    with torch.no_grad():
+        for s in range(0, len(z1), 1024):
+            c = {k: v[s:s + 1024] for k, v in cond.items()}
+            fut = model.decode_latent(c["hist"], z1[s:s + 1024]) * model.feat_std + model.feat_mean
+            q, _, _ = decode(fut, c["hist_rpy"][:, -1, 2], c["hist_root"][:, -1, :2])
+            for i in range(len(q)):
+                rep = screen.check(q[i].double().numpy(), 1.0 / 50.0, prev=c["hist_q"][i].double().numpy())
+                hist = screen.check(c["hist_q"][i].double().numpy(), 1.0 / 50.0)
+                keep[s + i] = bool(rep.ok) or not bool(hist.ok)
+    return keep

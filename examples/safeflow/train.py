@@ -22,7 +22,7 @@ from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
 from .guidance import GuidanceConfig, PhysicsCost
-from .reflow import reflow_loss, teacher_pairs
+from .reflow import reflow_loss, rollout_conditions, screen_pairs, teacher_pairs
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
 
@@ -61,6 +61,12 @@ def main(argv=None) -> int:
                     help="a safeflow.pt whose VAE and flow are kept: only reflow is redone")
     ap.add_argument("--guidance-clamp", type=float, default=GuidanceConfig().clamp)
     ap.add_argument("--lam-col", type=float, default=GuidanceConfig().lam_col)
+    ap.add_argument("--col-buffer", type=float, default=GuidanceConfig().col_buffer,
+                    help="extra clearance (m) of the guidance collision barrier beyond the sphere margin")
+    ap.add_argument("--rollout-pairs", type=int, default=0,
+                    help="extra teacher conditions from closed-loop rollouts of the resumed reflow student")
+    ap.add_argument("--screen-pairs", action="store_true",
+                    help="distil only teacher samples that pass flowguard.KinematicScreen (limits + spheres)")
     args = ap.parse_args(argv)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
@@ -185,7 +191,7 @@ def main(argv=None) -> int:
 
     # ---- physics-aware reflow --------------------------------------------------------------
     model.eval()
-    gcfg = GuidanceConfig(clamp=args.guidance_clamp, lam_col=args.lam_col)
+    gcfg = GuidanceConfig(clamp=args.guidance_clamp, lam_col=args.lam_col, col_buffer=args.col_buffer)
     cost = PhysicsCost(kin, gcfg)
     idx = torch.randint(len(zn_tr), (args.reflow_pairs,))
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
@@ -196,7 +202,21 @@ def main(argv=None) -> int:
     }
     for p in model.parameters():
         p.requires_grad_(False)
+    if args.rollout_pairs > 0:
+        if not args.resume:
+            raise SystemExit("--rollout-pairs needs --resume (a trained reflow student to roll out)")
+        rc = rollout_conditions(model, emb.numpy(), args.rollout_pairs, seed=args.seed)
+        rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
+        cond = {k: torch.cat([cond[k], rc[k]]) for k in cond}
+        log(f"{args.rollout_pairs} teacher conditions from reflow-student rollouts")
     z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log)
+    if args.screen_pairs:
+        from flowguard.kinematic import KinematicScreen
+
+        keep = screen_pairs(model, cond, z1, KinematicScreen.for_g1())
+        log(f"screened pairs: kept {int(keep.sum())}/{len(keep)} that pass KinematicScreen")
+        z0, z1 = z0[keep], z1[keep]
+        cond = {k: v[keep] for k, v in cond.items()}
     for p in model.parameters():
         p.requires_grad_(True)
     model.train()
@@ -214,7 +234,8 @@ def main(argv=None) -> int:
     torch.save({"state_dict": sd, "config": model.config, "prompts": win.prompts,
                 "val_clips": list(VAL_CLIPS), "stand_prompts": list(STAND_PROMPTS),
                 "train_seconds": time.time() - t_start,
-                "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col}, args.out / "safeflow.pt")
+                "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col, "col_buffer": args.col_buffer,
+                "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs)}, args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
     try:
