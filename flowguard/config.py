@@ -229,26 +229,36 @@ def _with_accept(scorer, accept: float):
     return rethreshold(accept)
 
 
+def resolve_import(target: str, app_dir: Optional[os.PathLike] = None):
+    """The object named by ``"package.module:attr"``.
+
+    The module is imported by name (``flowguard`` never imports ``examples`` by
+    itself). Like uvicorn's ``--app-dir``, ``app_dir`` is put on ``sys.path`` so
+    a project checkout's packages resolve.
+    """
+    if not isinstance(target, str) or ":" not in target:
+        raise ConfigError(f"expected an import string 'package.module:callable'; got {target!r}")
+    module_name, _, attr = target.partition(":")
+    if app_dir is not None and str(app_dir) not in sys.path:
+        sys.path.insert(0, str(app_dir))
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(f"cannot import {module_name!r} ({exc}); run from the project root or pass --app-dir") from exc
+    try:
+        return getattr(module, attr)
+    except AttributeError as exc:
+        raise ConfigError(f"{module_name!r} has no attribute {attr!r}") from exc
+
+
 def load_generator(spec: Mapping[str, Any], app_dir: Optional[os.PathLike] = None):
     """Instantiate a generator from ``{"factory": "module:callable", "kwargs": {...}}``.
 
-    The module is imported by name (``flowguard`` never imports ``examples`` by
-    itself). Like uvicorn's ``--app-dir``, ``app_dir`` (default: the current
-    directory) is put on ``sys.path`` so a project checkout's packages resolve.
+    ``app_dir`` (default: the current directory) is where the factory's package
+    is looked for, see :func:`resolve_import`.
     """
     factory = spec.get("factory") if spec else None
     if not factory or ":" not in factory:
         raise ConfigError(f"[generator] factory must look like 'package.module:callable', got {factory!r}")
-    module_name, _, attr = factory.partition(":")
-    app_dir = str(Path(app_dir) if app_dir is not None else Path.cwd())
-    if app_dir not in sys.path:
-        sys.path.insert(0, app_dir)
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ConfigError(f"[generator] cannot import {module_name!r} ({exc}); run from the project root or pass --app-dir") from exc
-    try:
-        make = getattr(module, attr)
-    except AttributeError as exc:
-        raise ConfigError(f"[generator] {module_name!r} has no attribute {attr!r}") from exc
+    make = resolve_import(factory, app_dir if app_dir is not None else Path.cwd())
     return make(**dict(spec.get("kwargs") or {}))

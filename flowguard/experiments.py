@@ -25,7 +25,6 @@ threshold never triggers, so the probe only measures.
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import os
 import sys
@@ -37,6 +36,7 @@ from typing import Callable, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
+from .config import resolve_import
 from .errors import ConfigError, InputValidationError
 
 ARMS = {  # arm label -> (generator variant, gated)
@@ -154,20 +154,8 @@ class RunContext:
 
 
 def resolve(target: str, app_dir: Optional[str] = None):
-    """The object named by ``"package.module:attr"`` (imported with ``app_dir`` on ``sys.path``)."""
-    if not isinstance(target, str) or ":" not in target:
-        raise ConfigError(f"expected an import string 'package.module:callable'; got {target!r}")
-    module_name, _, attr = target.partition(":")
-    if app_dir and app_dir not in sys.path:
-        sys.path.insert(0, app_dir)
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ConfigError(f"cannot import {module_name!r} ({exc}); run from the project root or pass --app-dir") from exc
-    try:
-        return getattr(module, attr)
-    except AttributeError as exc:
-        raise ConfigError(f"{module_name!r} has no attribute {attr!r}") from exc
+    """The object named by ``"package.module:attr"`` (see :func:`flowguard.config.resolve_import`)."""
+    return resolve_import(target, app_dir)
 
 
 # Per-process caches: a Ray or pool worker builds each model once and reuses it for its tasks.
