@@ -31,11 +31,11 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from flowguard.commands.demo import DEFAULT_CONFIG
-    from flowguard.config import build_gate, load_generator
+    from flowguard.commands.demo import default_gate
+    from flowguard.config import load_generator
     from flowguard.testing import ToyFlowGenerator
 
-    gate = build_gate(DEFAULT_CONFIG, base_dir=ROOT)
+    gate = default_gate()
     if args.generator == "reference":
         generator = load_generator({"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": args.variant}}, app_dir=ROOT)
         name = f"SafeFlow ({args.variant})"

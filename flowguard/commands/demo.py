@@ -24,6 +24,10 @@ DEFAULT_SCRIPT = (
 )
 DEFAULT_SECONDS = 14.0
 
+REFERENCE_CONFIG = PROJECT_ROOT / "examples" / "gate.toml"
+"""The Gate around the reference model (its tau_stab is fitted to that model)."""
+
+# Used when the examples/ checkout is absent: the toy model runs behind the paper's settings.
 DEFAULT_CONFIG = {
     "semantic": {"calibration": "calibration/stage1_minilm.npz", "encoder": "minilm"},
     "instability": {"num_probes": 16, "method": "auto", "tau_stab": 5.0, "probe_time": 0.0},
@@ -36,12 +40,24 @@ DEFAULT_CONFIG = {
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="run a scripted gated streaming session on the reference model")
     p.add_argument("--out", default="flowguard-demo", help="output directory (decisions.jsonl, timeline.png)")
-    p.add_argument("--config", default=None, help="Gate TOML config (default: embedded)")
+    p.add_argument("--config", default=None,
+                   help="Gate TOML config (default: examples/gate.toml, else embedded defaults)")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s")
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
     p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the generator factory is imported from")
     p.add_argument("--seed", type=int, default=None, help="base seed (default: the config's [generator] seed)")
     p.set_defaults(func=run)
+
+
+def default_gate(config=None):
+    """The Gate of ``config``, else of ``examples/gate.toml``, else of the embedded defaults."""
+    from ..config import build_gate
+
+    if config:
+        return build_gate(config)
+    if REFERENCE_CONFIG.exists():
+        return build_gate(REFERENCE_CONFIG)
+    return build_gate(DEFAULT_CONFIG, base_dir=PROJECT_ROOT)
 
 
 def _generator(gate, args):
@@ -59,11 +75,10 @@ def _generator(gate, args):
 
 
 def run(args) -> int:
-    from ..config import build_gate
     from ..decision_log import DecisionLog, read_log, summarize
     from ..plots import decision_timeline
 
-    gate = build_gate(args.config) if args.config else build_gate(DEFAULT_CONFIG, base_dir=PROJECT_ROOT)
+    gate = default_gate(args.config)
     generator, name = _generator(gate, args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
