@@ -9,7 +9,6 @@ Writes ``safeflow.pt`` (a plain state dict, loads with ``weights_only=True``) an
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import time
 from pathlib import Path
