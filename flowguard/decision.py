@@ -117,7 +117,7 @@ class Decision:
         for name, label in (("semantic", "d2"), ("instability", "R")):
             r = self.stages.get(name)
             if r is not None and r.score is not None:
-                parts.append(f"{label}={r.score:7.2f}/{r.threshold:.2f}" if r.threshold is not None else f"{label}={r.score:7.2f}")
+                parts.append(f"{label}={r.score:8.4g}/{r.threshold:.4g}" if r.threshold is not None else f"{label}={r.score:8.4g}")
             elif r is not None:
                 parts.append(f"{label}={r.status}")
         parts.append(f"{self.total_ms:7.2f} ms")

@@ -75,6 +75,15 @@ def _generator(gate, args):
 
 
 def run(args) -> int:
+    import warnings
+
+    with warnings.catch_warnings():  # restores the caller's warning display on exit
+        # A CLI prints a warning (e.g. Stage 2 falling back to vjp) as one 'note:' line.
+        warnings.showwarning = lambda message, *rest, **kw: print(f"note: {message}", file=sys.stderr)
+        return _run(args)
+
+
+def _run(args) -> int:
     from ..decision_log import DecisionLog, read_log, summarize
     from ..plots import decision_timeline
 
