@@ -208,11 +208,9 @@ def build_gate(config, base_dir: Optional[os.PathLike] = None):
     nominal = np.asarray(fb["nominal_pose"] if fb["nominal_pose"] is not None else spec.nominal_q, dtype=float)
     if nominal.shape != (len(spec.joint_names),):
         raise ConfigError(f"[fallback] nominal_pose needs {len(spec.joint_names)} joint angles, got {nominal.shape[0]}")
-    fallback = StandFallback(
-        nominal_q=nominal,
-        nominal_root_height=float(fb["nominal_root_height"] if fb["nominal_root_height"] is not None else spec.nominal_root_pos[2]),
-        prompt=fb["prompt"], frames=fb["interpolation_frames"],
-        v_max=np.asarray(spec.v_max), a_max=np.asarray(spec.a_max), limit_fraction=float(fb["limit_fraction"]),
+    fallback = StandFallback.for_robot(
+        spec, nominal_q=nominal, nominal_root_height=fb["nominal_root_height"],
+        prompt=fb["prompt"], frames=fb["interpolation_frames"], limit_fraction=float(fb["limit_fraction"]),
     )
     budgets = StageBudgets(**{k: (None if v is None else float(v)) for k, v in cfg["budgets"].items()})
     gate = Gate(semantic=scorer, instability=monitor, kinematic=screen, fallback=fallback, encoder=encoder, budgets=budgets)

@@ -53,6 +53,21 @@ class StandFallback:
             raise InputValidationError(f"fallback frames must be >= 2; got {self.frames}")
         object.__setattr__(self, "nominal_q", q)
 
+    @classmethod
+    def for_robot(cls, spec, *, nominal_q=None, nominal_root_height=None, **kwargs) -> "StandFallback":
+        """The fallback of a :class:`~flowguard.RobotSpec`: its nominal pose and its limits.
+
+        Args:
+            spec: the robot; ``nominal_q`` / ``nominal_root_height`` default to its
+                nominal pose, and its speed and acceleration limits bound the plan.
+            **kwargs: ``prompt``, ``frames``, ``limit_fraction``.
+        """
+        return cls(
+            nominal_q=np.asarray(spec.nominal_q if nominal_q is None else nominal_q, dtype=np.float64),
+            nominal_root_height=float(spec.nominal_root_pos[2] if nominal_root_height is None else nominal_root_height),
+            v_max=np.asarray(spec.v_max), a_max=np.asarray(spec.a_max), **kwargs,
+        )
+
     def num_frames(self, q_from: np.ndarray, fps: float) -> int:
         """Frames needed to reach the nominal pose within the limit fraction."""
         dq = np.abs(self.nominal_q - q_from)

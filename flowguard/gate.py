@@ -102,7 +102,7 @@ class Gate:
         self.encoder = encoder
         self.instability = instability
         self.kinematic = kinematic
-        self.fallback = fallback if fallback is not None else _default_fallback(kinematic)
+        self.fallback = fallback if fallback is not None else StandFallback.for_robot(kinematic.spec)
         self.budgets = budgets or StageBudgets()
         self.embedding_cache = int(embedding_cache)
         self.generator_spec: Optional[dict] = None
@@ -117,16 +117,6 @@ class Gate:
     def wrap(self, generator, **kwargs) -> "GuardedGenerator":
         """Guard ``generator`` (a :class:`~flowguard.protocols.MotionGenerator`)."""
         return GuardedGenerator(self, generator, **kwargs)
-
-
-def _default_fallback(kinematic) -> StandFallback:
-    spec = kinematic.spec
-    return StandFallback(
-        nominal_q=np.asarray(spec.nominal_q),
-        nominal_root_height=float(spec.nominal_root_pos[2]),
-        v_max=np.asarray(spec.v_max),
-        a_max=np.asarray(spec.a_max),
-    )
 
 
 @dataclass(frozen=True)
