@@ -215,7 +215,6 @@ def build_gate(config, base_dir: Optional[os.PathLike] = None):
     budgets = StageBudgets(**{k: (None if v is None else float(v)) for k, v in cfg["budgets"].items()})
     gate = Gate(semantic=scorer, instability=monitor, kinematic=screen, fallback=fallback, encoder=encoder, budgets=budgets)
     gate.generator_spec = cfg["generator"]
-    gate.config = cfg
     return gate
 
 

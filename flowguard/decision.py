@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping, Optional
 
 from .protocols import Segment
@@ -84,7 +84,6 @@ class Decision:
     held: bool = False
     awaiting: bool = False
     total_ms: float = 0.0
-    extra: dict = field(default_factory=dict, compare=False)
 
     def score(self, stage: str) -> Optional[float]:
         result = self.stages.get(stage)
@@ -106,7 +105,6 @@ class Decision:
             "executed_frames": self.executed.num_frames,
             "total_ms": round(self.total_ms, 4),
             "stages": {name: result.to_record() for name, result in self.stages.items()},
-            **self.extra,
         }
 
     def summary_line(self) -> str:
