@@ -265,6 +265,11 @@ class WholeBodyQP:
         qp = proxqp.dense.QP(H.shape[0], Aeq.shape[0], C.shape[0])
         qp.settings.eps_abs = 1e-6
         qp.settings.max_iter = 300  # a stuck solve counts as a failure instead of stalling the loop
+        # proxsuite's default infeasibility tolerances (1e-4) flag ~13 % of these problems
+        # infeasible although they are feasible (forces ~1e2 N next to accelerations ~1e0:
+        # badly scaled certificates); every one of them solves at 1e-10.
+        qp.settings.eps_primal_inf = 1e-10
+        qp.settings.eps_dual_inf = 1e-10
         qp.settings.verbose = False
         qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
         qp.init(H, c, Aeq, beq, C, lo, up)
