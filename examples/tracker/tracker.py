@@ -273,10 +273,16 @@ class Tracker:
         active = touching & np.repeat(contact, 4)
         if contact.any() and not active.any():
             active = np.repeat(contact, 4)
+        com_free = com[:2].copy()
         if sup_feet.any():
             com[:2] = _clamp_to_polygon(com[:2], pts[np.repeat(sup_feet, 4), :2], POLYGON_MARGIN)
         elif contact.any():
             com[:2] = _clamp_to_polygon(com[:2], pts[active, :2], POLYGON_MARGIN)
+        if np.linalg.norm(com[:2] - com_free) > 1e-9:
+            # A clamped target sits still on the polygon's boundary: the reference's CoM
+            # velocity (a step the robot has not taken yet) would put the capture-point
+            # target outside the support again.
+            vcom_t[:2] = 0.0
         com_acc = None
         if contact.any():
             com_acc = self._dcm_law(q, v, com, vcom_t, pts, active)
