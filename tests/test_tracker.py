@@ -14,7 +14,7 @@ pytest.importorskip("proxsuite")
 
 from examples.tracker import reference as R  # noqa: E402
 from examples.tracker import sim  # noqa: E402
-from examples.tracker.tracker import Tracker, _clamp_to_polygon, _limit_lean, track  # noqa: E402
+from examples.tracker.tracker import COP_MARGIN, Tracker, _clamp_to_polygon, _limit_lean, track  # noqa: E402
 from flowguard.errors import InputValidationError  # noqa: E402
 
 MOTIONS = Path(os.environ.get("FLOWGUARD_MOTIONS", Path(__file__).resolve().parents[1].parent / "shared" / "motions"))
@@ -90,6 +90,11 @@ def test_clamp_to_polygon():
     # The polygon is shrunk toward its centroid so that each vertex moves in by the margin.
     edge = 0.5 + 0.5 * (1 - 0.1 / np.sqrt(0.5))
     assert np.allclose(_clamp_to_polygon(np.array([2.0, 0.5]), sq, 0.1), [edge, 0.5])
+    # A negative margin grows it the same way: a point just outside stays, one far out
+    # lands on the grown boundary (not on the original one).
+    assert np.allclose(_clamp_to_polygon(np.array([1.01, 0.5]), sq, -0.1), [1.01, 0.5])
+    grown = 0.5 + 0.5 * (1 + 0.1 / np.sqrt(0.5))
+    assert np.allclose(_clamp_to_polygon(np.array([2.0, 0.5]), sq, -0.1), [grown, 0.5])
     seg = np.array([[0, 0], [1, 0]], dtype=float)  # degenerate support: an edge
     assert np.allclose(_clamp_to_polygon(np.array([0.5, 1.0]), seg, 0.1), [0.5, 0.0])
 
@@ -105,7 +110,7 @@ def test_limit_lean_tilts_back_to_the_cap():
     assert np.array_equal(_limit_lean(small, np.radians(30.0)), small)
 
 
-def test_capture_point_law_asks_for_a_cop_inside_the_feet():
+def test_capture_point_law_asks_for_a_cop_at_most_cop_margin_outside_the_feet():
     tr = Tracker()
     ref = R.nominal_reference(0.1)
     tr.reset({k: ref[k][0] for k in ("root_pos", "root_quat_wxyz", "joint_pos")})
@@ -117,6 +122,7 @@ def test_capture_point_law_asks_for_a_cop_inside_the_feet():
     c = pin.centerOfMass(pm, pd, q)
     omega2 = 9.81 / (c[2] - pts[:, 2].min())
     rng = np.random.default_rng(0)
+    outside = []
     for _ in range(20):
         v = np.zeros(35)
         v[:3] = rng.normal(scale=0.5, size=3)  # pelvis pushed: capture point anywhere
@@ -124,7 +130,10 @@ def test_capture_point_law_asks_for_a_cop_inside_the_feet():
         acc = tr._dcm_law(q, v, target, np.zeros(3), pts, active)
         cop = c[:2] - acc / omega2
         assert np.all(np.isfinite(acc))
-        assert _clamp_to_polygon(cop, pts[:, :2], 0.0) == pytest.approx(cop, abs=1e-9)  # inside the soles
+        # Inside the soles grown by -COP_MARGIN (the bounded hip strategy), and no further.
+        assert _clamp_to_polygon(cop, pts[:, :2], COP_MARGIN) == pytest.approx(cop, abs=1e-9)
+        outside.append(not np.allclose(_clamp_to_polygon(cop, pts[:, :2], 0.0), cop, atol=1e-6))
+    assert COP_MARGIN < 0 and any(outside)  # far targets do ask for a CoP beyond the soles
 
 
 def test_streaming_interface_rejects_bad_frames():

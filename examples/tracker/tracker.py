@@ -28,7 +28,7 @@ LANDING_HEIGHT = 0.04  # m, a reference-contact foot this close to the floor is 
 LIFT_MARGIN = 0.01  # m, capture point must be this far inside the support before a foot lifts
 POLYGON_MARGIN = 0.04  # m, CoM target kept this far inside the support polygon
 SOLE_CENTER = np.array([0.035, 0.0, -0.035])
-COP_MARGIN = 0.02  # m, the CoP the CoM law asks for stays this far inside the contact polygon
+COP_MARGIN = -0.02  # m, the CoP the CoM law asks for may lie this far outside the contact polygon (negative: outside)
 K_DCM = 4.0  # 1/s, convergence rate of the capture point (DCM) to its target
 OFFSET_RATE = 0.3  # m/s, fastest drift of the reference-to-robot xy offset
 SWING_SPEED = 1.0  # m/s, fastest swing-foot target; a foot held down then released catches up at this speed
@@ -323,10 +323,14 @@ class Tracker:
         """Horizontal CoM acceleration (2,) m/s^2 from a capture-point (DCM) law.
 
         ``xi = c + c_dot / omega`` is driven to the target's capture point by asking for
-        the CoP ``p = xi + (K_DCM / omega) (xi - xi_t)``; ``p`` is clamped COP_MARGIN inside
-        the contact polygon, and the CoM acceleration that CoP produces, ``omega^2 (c - p)``,
-        is what the QP tracks. A PD on the CoM asks for CoPs far outside a 6 cm wide foot
-        for a few cm of error; this law never asks for more than the feet can give.
+        the CoP ``p = xi + (K_DCM / omega) (xi - xi_t)``; ``p`` is clamped to the contact
+        polygon grown by ``-COP_MARGIN`` (2 cm), and the CoM acceleration that CoP produces,
+        ``omega^2 (c - p)``, is what the QP tracks. A PD on the CoM asks for CoPs far
+        outside a 6 cm wide foot for a few cm of error; this law asks for at most 2 cm
+        beyond the feet, which the QP (whose contact forces stay inside the polygon) can
+        only meet by changing the centroidal angular momentum: a bounded hip strategy.
+        With the CoP kept inside, a CoM that reached the edge of the foot could not be
+        brought back (quasi-static clips 19/21 -> 20/21, see the tracker README).
         """
         pin, m, d = self.pin, self.pin_model, self.qp.data
         c = pin.centerOfMass(m, d, q, v).copy()
@@ -375,7 +379,8 @@ def _inside(p: np.ndarray, pts: np.ndarray, margin: float) -> bool:
 def _clamp_to_polygon(p: np.ndarray, pts: np.ndarray, margin: float) -> np.ndarray:
     """Project ``p`` (2,) into the convex hull of ``pts`` (N, 2) shrunk toward its centroid.
 
-    The shrink moves every hull vertex ``margin`` (m) toward the centroid.
+    The shrink moves every hull vertex ``margin`` (m) toward the centroid (a negative
+    ``margin`` grows the hull: see COP_MARGIN).
 
     With fewer than three non-collinear points the support is a segment or a point
     and ``p`` is projected onto it.
@@ -393,7 +398,7 @@ def _clamp_to_polygon(p: np.ndarray, pts: np.ndarray, margin: float) -> np.ndarr
         return p
     # Shrink toward the centroid, then take the nearest point on the shrunk boundary.
     c = verts.mean(axis=0)
-    scale = np.clip(1 - margin / np.maximum(np.linalg.norm(verts - c, axis=1), 1e-6), 0.1, 1)
+    scale = np.clip(1 - margin / np.maximum(np.linalg.norm(verts - c, axis=1), 1e-6), 0.1, 2.0)
     verts = c + (verts - c) * scale[:, None]
     best, bd = p, np.inf
     for i in range(len(verts)):
