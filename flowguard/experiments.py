@@ -153,6 +153,83 @@ class RunContext:
     method: str = "auto"
 
 
+    def fingerprint(self) -> dict:
+        """What a rollout depends on beyond its task, as ``{component: sha256}``.
+
+        ``settings`` (every field but ``app_dir``), and the bytes of the files behind
+        ``generator``, ``tracker`` and ``encoder`` (the module's whole package
+        directory: code and checkpoint) and behind ``gate`` (the TOML and the files
+        it names, e.g. the Stage 1 calibration). A Parquet dataset records it, and
+        :meth:`RolloutStore.bind` refuses to mix rollouts made under another one: the
+        task id alone says nothing about the model or tracker that ran it.
+        """
+        fields = {k: v for k, v in asdict(self).items() if k != "app_dir"}
+        out = {"settings": hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()}
+        for name in ("generator", "tracker", "encoder"):
+            target = getattr(self, name)
+            if ":" in target:
+                out[name] = _digest(_import_files(target.partition(":")[0], self.app_dir))
+        if self.gate.endswith(".toml") or ":" not in self.gate:
+            path = Path(self.gate) if Path(self.gate).is_absolute() else Path(self.app_dir) / self.gate
+            out["gate"] = _digest(_toml_files(path))
+        else:
+            out["gate"] = _digest(_import_files(self.gate.partition(":")[0], self.app_dir))
+        return out
+
+
+def _import_files(module: str, app_dir: str) -> list:
+    """The files behind a module: its package directory (all files), or the module file itself."""
+    import importlib.util
+
+    if app_dir and app_dir not in sys.path:
+        sys.path.insert(0, app_dir)
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.origin or not Path(spec.origin).is_file():
+        return []  # unresolvable here: only the name (in "settings") is fingerprinted
+    origin = Path(spec.origin)
+    if spec.submodule_search_locations:  # a package: everything under its directory
+        return sorted(f for f in origin.parent.rglob("*") if f.is_file() and "__pycache__" not in f.parts)
+    return [origin]
+
+
+def _toml_files(path: Path) -> list:
+    """A Gate TOML and the existing files its string values name (relative to the TOML)."""
+    if not path.is_file():
+        return [path]
+    import tomllib
+
+    files = [path]
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError):
+        return files
+    stack = [doc]
+    while stack:
+        node = stack.pop()
+        values = node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
+        for v in values:
+            if isinstance(v, (dict, list)):
+                stack.append(v)
+            elif isinstance(v, str) and ("/" in v or "." in v) and (path.parent / v).is_file():
+                files.append((path.parent / v).resolve())
+    return files
+
+
+def _digest(files: Iterable[Path]) -> str:
+    """sha256 over (name, bytes) of each file; a missing file counts by its name only."""
+    h = hashlib.sha256()
+    for f in files:
+        f = Path(f)
+        h.update(f.name.encode() + b"\0")
+        if f.is_file():
+            h.update(f.read_bytes())
+        h.update(b"\1")
+    return h.hexdigest()
+
+
 def resolve(target: str, app_dir: Optional[str] = None):
     """The object named by ``"package.module:attr"`` (see :func:`flowguard.config.resolve_import`)."""
     return resolve_import(target, app_dir)
@@ -348,6 +425,31 @@ class RolloutStore:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
 
+    def bind(self, fingerprint: Mapping[str, str]) -> None:
+        """Tie the dataset to a :meth:`RunContext.fingerprint`, or refuse a different one.
+
+        A dataset that already holds rollouts made under another generator, tracker,
+        Gate or settings raises :class:`~flowguard.errors.ConfigError` naming what
+        changed (resuming it would mix two systems in one table); an empty one, or
+        one without a record (written before records existed), takes the new one.
+        """
+        from .errors import ConfigError
+
+        path = self.root / "context.json"
+        fingerprint = dict(fingerprint)
+        if path.is_file() and self.done_ids():
+            try:
+                old = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise ConfigError(f"{path} is not valid JSON ({exc}); delete it or choose another --data directory") from exc
+            changed = sorted(k for k in set(old) | set(fingerprint) if old.get(k) != fingerprint.get(k))
+            if changed:
+                raise ConfigError(f"{self.root} holds rollouts made with a different {', '.join(changed)} "
+                                  f"(files or settings changed since); choose another --data directory or delete it")
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(fingerprint, indent=1, sort_keys=True))
+        os.replace(tmp, path)
+
     def done_ids(self) -> set:
         """Task ids already finished without error."""
         done = set()
@@ -411,12 +513,15 @@ def execute(tasks: Sequence[RolloutTask], ctx: RunContext, store: RolloutStore, 
         executor: "auto", "ray", "process" or "serial" (see :func:`choose_executor`).
         address: an existing Ray cluster (``ray.init(address=...)``).
         resume: skip task ids already finished; without it a non-empty store is an error.
+            A store whose rollouts were made under another ``ctx.fingerprint()`` (a changed
+            checkpoint, tracker, Gate TOML or calibration) is an error either way.
         worker: the task function (``run_rollout``; tests inject others).
 
     Returns:
         ``{"executor", "ran", "skipped", "errors", "wall_s", "rollouts_per_min"}``.
     """
     unique = list({t.task_id: t for t in tasks}.values())
+    store.bind(ctx.fingerprint())
     done = store.done_ids()
     if done and not resume:
         mine = done & {t.task_id for t in unique}

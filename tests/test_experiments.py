@@ -125,6 +125,40 @@ def test_failed_rollouts_are_recorded_and_redone_on_resume(tmp_path):
     assert again == [1] and len(store.done_ids()) == 3
 
 
+def test_fingerprint_follows_the_files_behind_the_import_strings_and_the_gate(tmp_path):
+    pkg = tmp_path / "fakepkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("def track(ref):\n    return ref\n")
+    (pkg / "weights.bin").write_bytes(b"\x00" * 16)
+    (tmp_path / "cal.npz").write_bytes(b"calibration v1")
+    (tmp_path / "gate.toml").write_text('[semantic]\ncalibration = "cal.npz"\n')
+    ctx = ex.RunContext(generator="fakepkg:track", tracker="fakepkg:track", gate="gate.toml",
+                        encoder="minilm", app_dir=str(tmp_path))
+    fp = ctx.fingerprint()
+    assert fp == ctx.fingerprint() and set(fp) == {"settings", "generator", "tracker", "gate"}
+    (pkg / "weights.bin").write_bytes(b"\x01" * 16)  # a new checkpoint next to the code
+    fp2 = ctx.fingerprint()
+    assert fp2["tracker"] != fp["tracker"] and fp2["gate"] == fp["gate"] and fp2["settings"] == fp["settings"]
+    (tmp_path / "cal.npz").write_bytes(b"calibration v2")  # a file the Gate TOML names
+    assert ctx.fingerprint()["gate"] != fp2["gate"]
+    other = ex.RunContext(**{**asdict(ctx), "num_probes": 8})
+    assert other.fingerprint()["settings"] != fp["settings"]
+
+
+def test_a_store_refuses_rollouts_of_a_different_system(tmp_path):
+    tasks = [ex.RolloutTask("Flow", "flow", False, ((0.0, "walk"),), s, 50, "ID") for s in range(2)]
+    store = ex.RolloutStore(tmp_path)
+    ex.execute(tasks[:1], CTX, store, worker=_row, progress=False)
+    changed = ex.RunContext(**{**asdict(CTX), "num_probes": 8})
+    with pytest.raises(ConfigError, match="different settings"):
+        ex.execute(tasks, changed, store, resume=True, worker=_row, progress=False)
+    info = ex.execute(tasks, CTX, store, resume=True, worker=_row, progress=False)  # the same system resumes
+    assert info["ran"] == 1 and info["skipped"] == 1
+    (tmp_path / "context.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        ex.execute(tasks, CTX, store, resume=True, worker=_row, progress=False)
+
+
 def test_duplicate_tasks_run_once(tmp_path):
     t = ex.RolloutTask("A", "flow", False, ((0.0, "walk"),), 0, 50, "ID")
     seen = []
