@@ -219,13 +219,24 @@ def _toml_files(path: Path) -> list:
 
 
 def _digest(files: Iterable[Path]) -> str:
-    """sha256 over (name, bytes) of each file; a missing file counts by its name only."""
+    """sha256 over (name, content) of each file; a missing file counts by its name only.
+
+    A TOML file counts by its parsed values (an edited comment is not a new Gate).
+    """
+    import tomllib
+
     h = hashlib.sha256()
     for f in files:
         f = Path(f)
         h.update(f.name.encode() + b"\0")
         if f.is_file():
-            h.update(f.read_bytes())
+            data = f.read_bytes()
+            if f.suffix == ".toml":
+                try:
+                    data = json.dumps(tomllib.loads(data.decode()), sort_keys=True, default=str).encode()
+                except (tomllib.TOMLDecodeError, UnicodeDecodeError):
+                    pass
+            h.update(data)
         h.update(b"\1")
     return h.hexdigest()
 

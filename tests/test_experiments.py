@@ -140,7 +140,12 @@ def test_fingerprint_follows_the_files_behind_the_import_strings_and_the_gate(tm
     fp2 = ctx.fingerprint()
     assert fp2["tracker"] != fp["tracker"] and fp2["gate"] == fp["gate"] and fp2["settings"] == fp["settings"]
     (tmp_path / "cal.npz").write_bytes(b"calibration v2")  # a file the Gate TOML names
-    assert ctx.fingerprint()["gate"] != fp2["gate"]
+    fp3 = ctx.fingerprint()
+    assert fp3["gate"] != fp2["gate"]
+    (tmp_path / "gate.toml").write_text('# a comment\n[semantic]\ncalibration = "cal.npz"\n')
+    assert ctx.fingerprint()["gate"] == fp3["gate"]  # comments are not settings
+    (tmp_path / "gate.toml").write_text('[semantic]\ncalibration = "cal.npz"\n[instability]\ntau_stab = 0.1\n')
+    assert ctx.fingerprint()["gate"] != fp3["gate"]
     other = ex.RunContext(**{**asdict(ctx), "num_probes": 8})
     assert other.fingerprint()["settings"] != fp["settings"]
 
