@@ -33,7 +33,6 @@ MU = 0.6  # friction used by the QP (MuJoCo floor: 1.0), margin for the pyramid
 F_MAX = 800.0  # N per sole corner
 TAU_MARGIN = 0.95
 LIMIT_HORIZON = 0.1  # s
-SWING_HIGH = (0.10, 0.25)  # m, foot-frame target heights over which the swing weight goes from w_foot to w_foot_high
 W_SOFT_CONTACT = 1e4  # weight of the contact-foot accelerations when the hard QP is infeasible
 
 
@@ -54,7 +53,6 @@ class Gains:
     w_com_z: float = 100.0
     w_torso: float = 20.0
     w_foot: float = 500.0
-    w_foot_high: float = 50.0  # swing-foot weight once its target is SWING_HIGH[1] above the floor
     w_post_leg: float = 0.3
     w_post_upper: float = 3.0
     w_reg_a: float = 1e-4
@@ -183,12 +181,7 @@ class WholeBodyQP:
             e_rot = pin.log3(target.foot_rot[k] @ oMf.rotation.T)
             e = np.concatenate([e_pos, e_rot])
             b = g.kp_foot * e + g.kd_foot * (np.concatenate([target.foot_vel[k], np.zeros(3)]) - vfeet[k])
-            # A swing foot near the floor is placed in the world (landing); one high in
-            # the air is left mostly to the posture task, so that a reference pose the
-            # robot's trunk does not match (an arabesque) cannot fold the stance leg.
-            z = float(target.foot_pos[k, 2])
-            t = np.clip((z - SWING_HIGH[0]) / (SWING_HIGH[1] - SWING_HIGH[0]), 0.0, 1.0)
-            task(Jfeet[k], b - drifts[k], g.w_foot + t * (g.w_foot_high - g.w_foot))
+            task(Jfeet[k], b - drifts[k], g.w_foot)
 
         A_post = np.zeros((29, nv))
         A_post[:, 6:] = np.eye(29)
