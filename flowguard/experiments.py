@@ -158,7 +158,7 @@ class RunContext:
 
         ``settings`` (every field but ``app_dir``), and the bytes of the files behind
         ``generator``, ``tracker`` and ``encoder`` (the module's whole package
-        directory: code and checkpoint) and behind ``gate`` (the TOML and the files
+        directory: code and checkpoint, not its docs, figures or CSVs) and behind ``gate`` (the TOML and the files
         it names, e.g. the Stage 1 calibration). A Parquet dataset records it, and
         :meth:`RolloutStore.bind` refuses to mix rollouts made under another one: the
         task id alone says nothing about the model or tracker that ran it.
@@ -177,8 +177,14 @@ class RunContext:
         return out
 
 
+# Documentation, figures and result tables next to the code do not change what a rollout does
+# (and ``eval_clips`` rewrites its CSV in the tracker's own folder).
+_NOT_INPUTS = {".md", ".rst", ".txt", ".png", ".jpg", ".jpeg", ".svg", ".gif", ".pdf", ".html", ".csv", ".pyc"}
+
+
 def _import_files(module: str, app_dir: str) -> list:
-    """The files behind a module: its package directory (all files), or the module file itself."""
+    """The files behind a module: its package directory (code, weights, configs; not docs,
+    figures or CSV tables), or the module file itself."""
     import importlib.util
 
     if app_dir and app_dir not in sys.path:
@@ -191,7 +197,8 @@ def _import_files(module: str, app_dir: str) -> list:
         return []  # unresolvable here: only the name (in "settings") is fingerprinted
     origin = Path(spec.origin)
     if spec.submodule_search_locations:  # a package: everything under its directory
-        return sorted(f for f in origin.parent.rglob("*") if f.is_file() and "__pycache__" not in f.parts)
+        return sorted(f for f in origin.parent.rglob("*")
+                      if f.is_file() and "__pycache__" not in f.parts and f.suffix.lower() not in _NOT_INPUTS)
     return [origin]
 
 

@@ -136,6 +136,9 @@ def test_fingerprint_follows_the_files_behind_the_import_strings_and_the_gate(tm
                         encoder="minilm", app_dir=str(tmp_path))
     fp = ctx.fingerprint()
     assert fp == ctx.fingerprint() and set(fp) == {"settings", "generator", "tracker", "gate"}
+    (pkg / "README.md").write_text("notes")  # docs and result tables are not inputs
+    (pkg / "results.csv").write_text("a,b\n1,2\n")
+    assert ctx.fingerprint() == fp
     (pkg / "weights.bin").write_bytes(b"\x01" * 16)  # a new checkpoint next to the code
     fp2 = ctx.fingerprint()
     assert fp2["tracker"] != fp["tracker"] and fp2["gate"] == fp["gate"] and fp2["settings"] == fp["settings"]

@@ -330,7 +330,7 @@ class Tracker:
         beyond the feet, which the QP (whose contact forces stay inside the polygon) can
         only meet by changing the centroidal angular momentum: a bounded hip strategy.
         With the CoP kept inside, a CoM that reached the edge of the foot could not be
-        brought back (quasi-static clips 19/21 -> 20/21, see the tracker README).
+        brought back (ablation: quasi-static clips 21/21 -> 20/21, see the tracker README).
         """
         pin, m, d = self.pin, self.pin_model, self.qp.data
         c = pin.centerOfMass(m, d, q, v).copy()
