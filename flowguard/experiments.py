@@ -152,14 +152,13 @@ class RunContext:
     num_probes: int = 16
     method: str = "auto"
 
-
     def fingerprint(self) -> dict:
         """What a rollout depends on beyond its task, as ``{component: sha256}``.
 
         ``settings`` (every field but ``app_dir``), and the bytes of the files behind
         ``generator``, ``tracker`` and ``encoder`` (the module's whole package
-        directory: code and checkpoint, not its docs, figures or CSVs) and behind ``gate`` (the TOML and the files
-        it names, e.g. the Stage 1 calibration). A Parquet dataset records it, and
+        directory: code and checkpoint, not its docs, figures or CSVs) and behind
+        ``gate`` (the TOML and the files it names, e.g. the Stage 1 calibration). A Parquet dataset records it, and
         :meth:`RolloutStore.bind` refuses to mix rollouts made under another one: the
         task id alone says nothing about the model or tracker that ran it.
         """

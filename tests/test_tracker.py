@@ -165,3 +165,16 @@ def test_clip_start_is_tracked():
         pytest.skip(f"real clips not found at {MOTIONS} (set FLOWGUARD_MOTIONS)")
     res = track(R.load_clip(path), seconds=2.0)
     assert res.metrics.success and res.metrics.frames == 100
+
+
+@pytest.mark.parametrize("clip", ["asap_step_forward_back_level4", "asap_APT_level2"])
+def test_quasi_static_clips_that_tipped_v2_over_stay_up(clip):
+    # v2 fell on both (frames 138 and 127): a lunge whose CoM leaves the feet in double
+    # support, and a stance on the toes of both feet. Each needs the capture-point law's
+    # bounded hip strategy, the 5 cm CoM margin and the QP tolerances of v3.
+    path = MOTIONS / f"{clip}.npz"
+    if not path.exists():
+        pytest.skip(f"real clips not found at {MOTIONS} (set FLOWGUARD_MOTIONS)")
+    res = track(R.load_clip(path))
+    assert res.metrics.success and res.metrics.fall_frame is None
+    assert res.executed["root_pos"][:, 2].min() > 0.5 and res.qp_failures == 0
