@@ -45,6 +45,9 @@ from .errors import ConfigError
 
 _NUM = (int, float)
 # section -> key -> (accepted types, default)
+# Keys whose values are files or folders, relative to the TOML's directory.
+PATH_KEYS = (("semantic", "calibration"), ("kinematic", "limits_dir"))
+
 SCHEMA: dict = {
     "semantic": {
         "enabled": (bool, True),
@@ -142,7 +145,7 @@ def load_config(config, base_dir: Optional[os.PathLike] = None) -> dict:
                 raise ConfigError(f"[{section}] {key} must be a {want}, got {value!r}")
             done[key] = value
         out[section] = done
-    for section, key in (("semantic", "calibration"), ("kinematic", "limits_dir")):
+    for section, key in PATH_KEYS:
         value = out[section][key]
         if value is not None and not Path(value).is_absolute():
             out[section][key] = str(base / value)

@@ -158,9 +158,10 @@ class RunContext:
         ``settings`` (every field but ``app_dir``), and the bytes of the files behind
         ``generator``, ``tracker`` and ``encoder`` (the module's whole package
         directory: code and checkpoint, not its docs, figures or CSVs) and behind
-        ``gate`` (the TOML and the files it names, e.g. the Stage 1 calibration). A Parquet dataset records it, and
-        :meth:`RolloutStore.bind` refuses to mix rollouts made under another one: the
-        task id alone says nothing about the model or tracker that ran it.
+        ``gate`` (the completed TOML and the files it names, e.g. the Stage 1
+        calibration). A Parquet dataset records it, and :meth:`RolloutStore.bind`
+        refuses to mix rollouts made under another one: the task id alone says nothing
+        about the model or tracker that ran it.
         """
         fields = {k: v for k, v in asdict(self).items() if k != "app_dir"}
         out = {"settings": hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()}
@@ -170,7 +171,7 @@ class RunContext:
                 out[name] = _digest(_import_files(target.partition(":")[0], self.app_dir))
         if self.gate.endswith(".toml") or ":" not in self.gate:
             path = Path(self.gate) if Path(self.gate).is_absolute() else Path(self.app_dir) / self.gate
-            out["gate"] = _digest(_toml_files(path))
+            out["gate"] = _gate_digest(path)
         else:
             out["gate"] = _digest(_import_files(self.gate.partition(":")[0], self.app_dir))
         return out
@@ -201,48 +202,33 @@ def _import_files(module: str, app_dir: str) -> list:
     return [origin]
 
 
-def _toml_files(path: Path) -> list:
-    """A Gate TOML and the existing files its string values name (relative to the TOML)."""
-    if not path.is_file():
-        return [path]
-    import tomllib
+def _gate_digest(path: Path) -> str:
+    """sha256 of a Gate TOML as :func:`~flowguard.config.load_config` completes it (defaults
+    filled in, so an edited comment is not a new Gate), with each file or folder it names
+    (the Stage 1 calibration, the limits) counted by its content, not by its path."""
+    from .config import PATH_KEYS, load_config
 
-    files = [path]
     try:
-        doc = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError):
-        return files
-    stack = [doc]
-    while stack:
-        node = stack.pop()
-        values = node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
-        for v in values:
-            if isinstance(v, (dict, list)):
-                stack.append(v)
-            elif isinstance(v, str) and ("/" in v or "." in v) and (path.parent / v).is_file():
-                files.append((path.parent / v).resolve())
-    return files
+        cfg = load_config(path)
+    except ConfigError:
+        return _digest([path])  # missing or invalid here: its name and bytes only
+    cfg.pop("_base_dir")
+    for section, key in PATH_KEYS:
+        value = cfg[section][key]
+        if value is not None:
+            p = Path(value)
+            cfg[section][key] = _digest(sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p])
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def _digest(files: Iterable[Path]) -> str:
-    """sha256 over (name, content) of each file; a missing file counts by its name only.
-
-    A TOML file counts by its parsed values (an edited comment is not a new Gate).
-    """
-    import tomllib
-
+    """sha256 over (name, bytes) of each file; a missing file counts by its name only."""
     h = hashlib.sha256()
     for f in files:
         f = Path(f)
         h.update(f.name.encode() + b"\0")
         if f.is_file():
-            data = f.read_bytes()
-            if f.suffix == ".toml":
-                try:
-                    data = json.dumps(tomllib.loads(data.decode()), sort_keys=True, default=str).encode()
-                except (tomllib.TOMLDecodeError, UnicodeDecodeError):
-                    pass
-            h.update(data)
+            h.update(f.read_bytes())
         h.update(b"\1")
     return h.hexdigest()
 
