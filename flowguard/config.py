@@ -90,6 +90,10 @@ SCHEMA: dict = {
         "kwargs": (dict, {}),
         "seed": (int, 0),
     },
+    "tracker": {  # used by `flowguard demo --sim` (flowguard.sim.tracking)
+        "factory": (str, None),
+        "kwargs": (dict, {}),
+    },
 }
 
 

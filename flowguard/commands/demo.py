@@ -46,6 +46,9 @@ def add_parser(sub) -> None:
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
     p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the generator factory is imported from")
     p.add_argument("--seed", type=int, default=None, help="base seed (default: the config's [generator] seed)")
+    from ..sim.cli import add_arguments as add_sim_arguments
+
+    add_sim_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -89,6 +92,10 @@ def _run(args) -> int:
 
     gate = default_gate(args.config)
     generator, name = _generator(gate, args)
+    if getattr(args, "sim", False):  # the closed loop in MuJoCo: flowguard/sim/cli.py
+        from ..sim.cli import run_sim
+
+        return run_sim(args, gate, generator, name, args.config or (REFERENCE_CONFIG if REFERENCE_CONFIG.exists() else None))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "decisions.jsonl"
