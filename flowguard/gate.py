@@ -281,6 +281,8 @@ class GuardedGenerator:
         embedding = self._stage_semantic(command, stages)
         segment = self._stage_generator(embedding, state, stages)
         self._stage_kinematic(segment, state, stages)
+        if getattr(self.gate.instability, "deferred", False):  # Stage 2 ran concurrently: read it last
+            self._stage_instability(self.gate.instability, stages)
         return segment
 
     def _stage_semantic(self, command: str, stages: dict) -> np.ndarray:
@@ -347,7 +349,8 @@ class GuardedGenerator:
         total = _ms(t0)
         probe_ms = 0.0
         if monitor is not None:
-            probe_ms = self._stage_instability(monitor, stages)
+            if not getattr(monitor, "deferred", False):
+                probe_ms = self._stage_instability(monitor, stages)
         else:
             stages["instability"] = StageResult("instability", "disabled", reason="Stage 2 disabled by configuration")
         gen_ms = max(total - probe_ms, 0.0)

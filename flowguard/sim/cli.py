@@ -19,7 +19,7 @@ def add_arguments(p) -> None:
                    help="with --sim: render the session offscreen to PATH (.mp4 or .gif)")
     g.add_argument("--realtime", action="store_true",
                    help="with --sim: pace the loop on the wall clock (default: simulated time, margin measured)")
-    g.add_argument("--buffer", type=int, default=2, help="with --sim: approved segments buffered ahead (default 2)")
+    g.add_argument("--buffer", type=int, default=3, help="with --sim: approved segments buffered ahead (default 3)")
     g.add_argument("--video-fps", type=float, default=12.5, help="with --video: frames per second of the video")
     g.add_argument("--video-size", default="320x240", help="with --video: WIDTHxHEIGHT in pixels")
 
@@ -44,8 +44,9 @@ def run_sim(args, gate, generator, name: str, config) -> int:
 
     size = _size(args.video_size)
     if args.video:
-        from .video import check_gl, writer_for
+        from .video import check_gl, use_offscreen_gl, writer_for
 
+        use_offscreen_gl()  # before the tracker imports mujoco: the backend is fixed at import
         writer_for(Path(args.video))  # an unsupported suffix fails before the session
         check_gl()  # fails in seconds with a typed error, before the session runs
     spec = tracker_spec(config)
@@ -77,7 +78,8 @@ def run_sim(args, gate, generator, name: str, config) -> int:
     if args.video:
         from .video import render_session
 
-        path = render_session(result, Path(args.video), gate.kinematic.spec, fps=args.video_fps, size=size)
+        path = render_session(result, Path(args.video), gate.kinematic.spec, fps=args.video_fps, size=size,
+                              fallback_prompt=gate.fallback.prompt)
         print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
     print(f"wrote {out / 'sim.json'}, {out / 'decisions.jsonl'} and {out / 'sim_frames.npz'}")
     return 0 if result.success else 1

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..decision import Decision
 
-GREEN, RED, AMBER = (40, 170, 70), (210, 50, 40), (230, 150, 20)
+GREEN, RED, AMBER = (60, 210, 90), (255, 80, 70), (255, 180, 40)
 
 
 @dataclass(frozen=True)
@@ -26,8 +26,10 @@ class OverlayText:
 
 def _score(decision: Decision, stage: str, label: str) -> str:
     result = decision.stages.get(stage)
-    if result is None or result.score is None:
-        return f"{label} {result.status if result is not None else '-'}"
+    if result is None:
+        return f"{label} not reached"
+    if result.score is None:
+        return f"{label} {result.status}"
     if result.threshold is None:
         return f"{label} {result.score:.4g}"
     op = ">" if result.score > result.threshold else "<="
@@ -35,7 +37,7 @@ def _score(decision: Decision, stage: str, label: str) -> str:
 
 
 def overlay_lines(t: float, decision: Optional[Decision], *, held: bool = False,
-                  rejection: Optional[Decision] = None) -> OverlayText:
+                  rejection: Optional[Decision] = None, fallback_prompt: str = "stand") -> OverlayText:
     """The overlay of one frame.
 
     Args:
@@ -44,6 +46,7 @@ def overlay_lines(t: float, decision: Optional[Decision], *, held: bool = False,
         held: the frame comes from the deadline-miss hold, not from the Gate.
         rejection: the last rejected decision while the Gate waits for a new command
             (its stage and scores stay on screen while the fallback command runs).
+        fallback_prompt: the Gate's fallback command (``gate.fallback.prompt``).
     """
     if decision is None:
         return OverlayText([f"t {t:5.2f} s", "waiting for the first approved segment"], AMBER)
@@ -58,7 +61,8 @@ def overlay_lines(t: float, decision: Optional[Decision], *, held: bool = False,
         lines.append(ran)
         colour = GREEN if rejection is None else AMBER
     else:
-        lines.append(f"ran: {'hold last frame' if decision.held else 'fallback ' + repr(decision.command)}")
+        lines.append("ran: hold the last safe frame" if decision.held
+                     else f"ran: fallback {fallback_prompt!r} (to the nominal pose)")
         colour = RED
     shown = decision if not decision.accepted else rejection
     if shown is not None:
@@ -82,7 +86,7 @@ def draw_overlay(frame: np.ndarray, text: OverlayText, font_px: int = 10) -> np.
         font = ImageFont.load_default()
     line_h = font_px + 2
     band = 4 + line_h * len(text.lines)
-    draw.rectangle([0, 0, img.width, band], fill=(0, 0, 0, 150))
+    draw.rectangle([0, 0, img.width, band], fill=(0, 0, 0, 190))
     draw.rectangle([0, 0, 3, band], fill=text.colour + (255,))
     for i, line in enumerate(text.lines):
         fill = text.colour if i == 2 else (235, 235, 235)

@@ -52,7 +52,8 @@ def summary(result: SimResult, *, info: Optional[dict] = None) -> dict:
     for d in decisions:
         if not d.accepted:
             rejected[d.stage] = rejected.get(d.stage, 0) + 1
-    slack = result.slack_s * 1e3
+    # Segments made before the controller started (the prefill) are ready at 0 by definition.
+    slack = np.asarray([s for s, p in zip(result.slack_s, result.played) if not (p.started_s == 0.0 == p.ready_s)]) * 1e3
     out = {
         "success": bool(result.success),
         "min_pelvis_height": _f(result.min_pelvis_height),

@@ -75,7 +75,7 @@ def visual_model(urdf_path: Path, joint_names, width: int, height: int):
 
     from ..robot import package_dirs_for
 
-    text = Path(urdf_path).read_text(encoding="utf-8")
+    text = re.sub(r"<!--.*?-->", "", Path(urdf_path).read_text(encoding="utf-8"), flags=re.S)
     text = re.sub(r"<collision>.*?</collision>", "", text, flags=re.S)  # draw the visuals only
 
     def resolve(match):
@@ -117,8 +117,7 @@ def visual_model(urdf_path: Path, joint_names, width: int, height: int):
 def _root_link(urdf_text: str) -> str:
     links = re.findall(r'<link name="([^"]+)"', urdf_text)
     children = set(re.findall(r'<child link="([^"]+)"', urdf_text))
-    roots = [name for name in links if name not in children]
-    return roots[0]
+    return [name for name in links if name not in children][0]
 
 
 class SessionRenderer:
@@ -241,7 +240,7 @@ def writer_for(path: Path, fps: float = 12.5):
 
 
 def render_session(result: SimResult, path: Path, spec, *, fps: float = 12.5, size: Tuple[int, int] = (320, 240),
-                   model=None) -> Path:
+                   model=None, fallback_prompt: str = "stand", font_px: int = 11) -> Path:
     """Render ``result`` to ``path`` (MP4 or GIF) with the Gate overlay; returns the written path.
 
     Args:
@@ -251,6 +250,8 @@ def render_session(result: SimResult, path: Path, spec, *, fps: float = 12.5, si
         fps: video frame rate (every ``round(sim fps / fps)``-th tick is drawn).
         size: (width, height) in pixels.
         model: a render model (default :func:`visual_model` of ``spec``'s URDF).
+        fallback_prompt: the Gate's fallback command, for the overlay.
+        font_px: overlay text size, px.
     """
     try:
         import PIL  # noqa: F401
@@ -279,8 +280,9 @@ def render_session(result: SimResult, path: Path, spec, *, fps: float = 12.5, si
                     rejection = None
                 last_item = i
             text = overlay_lines(float(result.times[k]), decision, held=result.source[k] == SOURCE_HOLD,
-                                 rejection=rejection if decision is not None and decision.accepted else None)
-            writer.append(draw_overlay(renderer.render(result.robot_q[k]), text))
+                                 rejection=rejection if decision is not None and decision.accepted else None,
+                                 fallback_prompt=fallback_prompt)
+            writer.append(draw_overlay(renderer.render(result.robot_q[k]), text, font_px=font_px))
     finally:
         renderer.close()
         writer.close()

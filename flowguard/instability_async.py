@@ -1,0 +1,228 @@
+"""Stage 2 off the generator's critical path: the probe evaluations on a second core.
+
+:class:`ConcurrentInstabilityMonitor` is an :class:`~flowguard.instability.InstabilityMonitor`
+whose hook returns at once: at the probe time it copies ``(z, u, cond, v)``, splits the M
+probe directions into ``parts`` chunks and hands them to a worker thread. The generator
+goes on (the Euler update, decoding, its features) and the Gate runs Stage 3 meanwhile;
+:meth:`end_step` then evaluates the chunks the worker has not started on the calling
+thread (work sharing) and waits for the rest. torch releases the GIL inside its ops, so
+on two cores the probe batch and the rest of the step really run side by side. Each chunk
+has its own :class:`~flowguard.instability.DirectionalSensitivity` (own buffers, own
+condition cache), and R, g-bar are computed over all M probes exactly as in one batch
+(``g_m`` of one probe does not depend on the others).
+
+Every fail-closed rule of the serial monitor holds, plus one: a reading that is not
+complete ``timeout_ms`` after :meth:`end_step` was called is a failed reading (R = inf,
+``error`` set), which the Gate rejects. A reading never leaks into a later step: the
+next :meth:`begin_step` abandons whatever is still running.
+
+The Gate reads a monitor with ``deferred = True`` after Stage 3 instead of right after
+the generator (``flowguard/gate.py``: the only hook this needs).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import math
+import sys
+import threading
+import time
+from typing import Any, Callable, List, Optional
+
+import numpy as np
+
+from .errors import ConfigError
+from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading, _short, _time_of
+
+
+def _set_torch_threads(n: Optional[int]) -> None:
+    torch = sys.modules.get("torch")  # a numpy field never pays for importing torch
+    if n is not None and torch is not None:
+        torch.set_num_threads(int(n))  # per thread with torch's OpenMP backend
+
+
+def _copy(x: Any) -> Any:
+    """A private copy of the array leaves of ``x`` (the generator may reuse its buffers)."""
+    if x is None or isinstance(x, (int, float, str)):
+        return x
+    if hasattr(x, "detach") and hasattr(x, "clone"):
+        return x.detach().clone()
+    if isinstance(x, np.ndarray):
+        return x.copy()
+    if isinstance(x, dict):
+        return type(x)((k, _copy(v)) for k, v in x.items())
+    if isinstance(x, tuple) and hasattr(x, "_fields"):
+        return type(x)(*(_copy(v) for v in x))
+    if isinstance(x, (list, tuple)):
+        return type(x)(_copy(v) for v in x)
+    return x
+
+
+class _Job:
+    """The chunks of one measurement, shared by the worker and the caller."""
+
+    def __init__(self, fn, z, u, uval, cond, v, probes: List[np.ndarray], parts: List[DirectionalSensitivity], t0: float):
+        self.fn, self.z, self.u, self.uval, self.cond, self.v = fn, z, u, uval, cond, v
+        self.probes, self.parts, self.t0 = probes, parts, t0
+        self.results: list = [None] * len(probes)
+        self.errors: list = [None] * len(probes)
+        self._next = 0
+        self._finished = 0
+        self._lock = threading.Lock()
+        self.done = threading.Event()  # every chunk has a result or an error
+        self.abandoned = False
+
+    def drain(self) -> None:
+        """Evaluate chunks until none is left to start."""
+        while not self.abandoned:
+            with self._lock:
+                i = self._next
+                if i >= len(self.probes):
+                    return
+                self._next += 1
+            try:
+                self.results[i] = self.parts[i]._evaluate(self.fn, self.z, self.u, self.cond, self.probes[i], self.v)
+            except Exception as exc:  # becomes a failed reading in end_step
+                self.errors[i] = exc
+            with self._lock:
+                self._finished += 1
+                if self._finished == len(self.probes):
+                    self.done.set()
+
+
+class ConcurrentInstabilityMonitor(InstabilityMonitor):
+    """An :class:`InstabilityMonitor` that measures R concurrently with the rest of the step.
+
+    Args:
+        tau_stab, probe_time, num_probes, method, seed, delta, dtype, history_size: as for
+            :class:`InstabilityMonitor`. ``method="auto"`` is resolved on the first probed
+            call (measured synchronously, like :meth:`warm_up`), then fixed.
+        parts: chunks the M probes are split into (>= 1; 2 suits two cores).
+        worker_threads: torch intra-op threads of the worker thread (None: torch's default).
+        timeout_ms: longest wait in :meth:`end_step` for the reading, ms (None: no limit).
+
+    Attributes:
+        deferred: True: the Gate reads this monitor after Stage 3.
+    """
+
+    deferred = True
+
+    def __init__(self, velocity_fn: Optional[Callable] = None, tau_stab: float = 5.0, probe_time: float = 0.0,
+                 num_probes: int = 16, method: str = "auto", seed: Optional[int] = None, *, parts: int = 2,
+                 worker_threads: Optional[int] = 1, timeout_ms: Optional[float] = None, **kwargs):
+        if isinstance(parts, bool) or not isinstance(parts, int) or not 1 <= parts <= num_probes // 2:
+            raise ConfigError(f"parts must be an int in [1, num_probes // 2] (each chunk needs >= 2 probes); got {parts!r}")
+        if timeout_ms is not None and not (isinstance(timeout_ms, (int, float)) and math.isfinite(timeout_ms) and timeout_ms > 0):
+            raise ConfigError(f"timeout_ms must be a positive number or None; got {timeout_ms!r}")
+        self._job: Optional[_Job] = None
+        self._future: Optional[concurrent.futures.Future] = None
+        super().__init__(velocity_fn, tau_stab, probe_time, num_probes, method, seed, **kwargs)
+        self.parts = int(parts)
+        self.timeout_ms = None if timeout_ms is None else float(timeout_ms)
+        self._rng = np.random.default_rng(seed)
+        self._method: Optional[str] = None if method == "auto" else method
+        self._chunks: Optional[List[DirectionalSensitivity]] = None
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="flowguard-stage2", initializer=_set_torch_threads,
+            initargs=(worker_threads,))
+
+    def begin_step(self) -> None:
+        """Start a generation step; a measurement still running from the last one is abandoned."""
+        if self._job is not None:
+            self._job.abandoned = True
+        self._job, self._future = None, None
+        super().begin_step()
+
+    def __call__(self, velocity_fn: Callable, z: Any, u: Any, cond: Any = None, v: Any = None) -> None:
+        """The hook: at the first call with ``u >= probe_time``, start the measurement and return."""
+        self._calls += 1
+        if self._reading is not None or self._job is not None:
+            return None
+        try:
+            uval = _time_of(u)
+        except Exception as exc:  # a hook never raises into the generator
+            self._reading = self._failed(float("nan"), f"unreadable ODE time u: {_short(exc)}", 0.0)
+            return None
+        self._last_u = uval
+        if uval < self.probe_time - 1e-9:
+            return None
+        fn = velocity_fn if velocity_fn is not None else self.velocity_fn
+        if self._method is None or fn is None:
+            # First call under "auto": measure here (it calibrates), then split from now on.
+            self._reading = self._measure(velocity_fn, z, u, uval, cond, v)
+            if self.sensitivity.calibration_ is not None:
+                self._method = self.sensitivity.calibration_.method
+            return None
+        t0 = time.perf_counter()
+        try:
+            job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), _copy(v), self._split(z), self._chunk_estimators(), t0)
+            self._future = self._pool.submit(job.drain)  # the worker may also find nothing left
+            self._job = job
+        except Exception as exc:
+            self._reading = self._failed(uval, _short(exc), 1e3 * (time.perf_counter() - t0))
+        return None
+
+    def end_step(self) -> InstabilityReading:
+        """Finish the measurement (sharing the chunks left), then record it like the serial monitor."""
+        job, future = self._job, self._future
+        if job is not None and self._reading is None:
+            self._reading = self._collect(job, future)
+        self._job, self._future = None, None
+        return super().end_step()
+
+    def warm_up(self, z: Any, u: Any, cond: Any = None, v: Any = None, velocity_fn: Optional[Callable] = None) -> str:
+        method = super().warm_up(z, u, cond, v, velocity_fn)
+        self._method = method
+        return method
+
+    def close(self) -> None:
+        """Stop the worker thread."""
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    # -- internals ------------------------------------------------------------------------
+    def _split(self, z) -> List[np.ndarray]:
+        latent = tuple(z.shape[1:])
+        eps = self._rng.standard_normal((self.num_probes,) + latent).astype(np.float64)
+        return [np.asarray(c) for c in np.array_split(eps, self.parts)]
+
+    def _chunk_estimators(self) -> List[DirectionalSensitivity]:
+        if self._chunks is None:
+            s = self.sensitivity
+            self._chunks = [DirectionalSensitivity(None, max(2, self.num_probes // self.parts), self._method, s.delta,
+                                                   s.dtype, None, s.backend) for _ in range(self.parts)]
+        return self._chunks
+
+    def _collect(self, job: _Job, future) -> InstabilityReading:
+        started = time.perf_counter()
+        job.drain()  # the calling thread takes the chunks the worker has not started
+        timeout = None if self.timeout_ms is None else max(0.0, self.timeout_ms / 1e3 - (time.perf_counter() - started))
+        if not job.done.wait(timeout):
+            job.abandoned = True
+            return self._failed(job.uval, f"Stage 2 reading late: not complete {self.timeout_ms:.1f} ms after the "
+                                "generator returned", 1e3 * (time.perf_counter() - job.t0))
+        latency = 1e3 * (time.perf_counter() - job.t0)
+        if self.timeout_ms is not None and 1e3 * (time.perf_counter() - started) > self.timeout_ms:
+            return self._failed(job.uval, f"Stage 2 reading late: not complete {self.timeout_ms:.1f} ms after the "
+                                "generator returned", latency)
+        for err in job.errors:
+            if err is not None:
+                return self._failed(job.uval, _short(err), latency)
+        if any(r is None for r in job.results):
+            return self._failed(job.uval, "Stage 2 reading incomplete: a probe chunk did not run", latency)
+        g = np.concatenate([r.g for r in job.results], axis=1)  # (B, M)
+        nonfinite = np.any([r.nonfinite for r in job.results], axis=0)
+        R = np.sqrt(np.mean((g - g.mean(axis=1, keepdims=True)) ** 2, axis=1))
+        R = np.where(nonfinite | ~np.isfinite(R), np.inf, R)
+        i = int(np.argmax(R))
+        Ri = float(R[i])
+        bad = bool(nonfinite.any())
+        triggered = bad or Ri > self.tau_stab
+        if bad:
+            reason = "non-finite latent or velocity: R = inf"
+        elif triggered:
+            reason = f"R {Ri:.4g} > tau_stab {self.tau_stab:.4g}"
+        else:
+            reason = f"R {Ri:.4g} <= tau_stab {self.tau_stab:.4g}"
+        evals = int(sum(r.num_evals for r in job.results))  # per batch row, all chunks
+        return InstabilityReading(Ri, float(np.mean(g[i])), job.uval, True, bad, triggered, None, reason, latency,
+                                  job.results[0].method, evals, self._step)
