@@ -6,7 +6,8 @@ probe directions into ``parts`` chunks and hands them to a worker thread. The ge
 goes on (the Euler update, decoding, its features) and the Gate runs Stage 3 meanwhile;
 :meth:`end_step` then evaluates the chunks the worker has not started on the calling
 thread (work sharing) and waits for the rest. torch releases the GIL inside its ops, so
-on two cores the probe batch and the rest of the step really run side by side. Each chunk
+on two cores the probe batch and the rest of the step really run side by side (with one
+torch intra-op thread per Python thread: ``torch.set_num_threads`` is process-wide). Each chunk
 has its own :class:`~flowguard.instability.DirectionalSensitivity` (own buffers, own
 condition cache), and R, g-bar are computed over all M probes exactly as in one batch
 (``g_m`` of one probe does not depend on the others).
@@ -38,7 +39,7 @@ from .instability import DirectionalSensitivity, InstabilityMonitor, Instability
 def _set_torch_threads(n: Optional[int]) -> None:
     torch = sys.modules.get("torch")  # a numpy field never pays for importing torch
     if n is not None and torch is not None:
-        torch.set_num_threads(int(n))  # per thread with torch's OpenMP backend
+        torch.set_num_threads(int(n))
 
 
 def _copy(x: Any) -> Any:
@@ -98,7 +99,9 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
             :class:`InstabilityMonitor`. ``method="auto"`` is resolved on the first probed
             call (measured synchronously, like :meth:`warm_up`), then fixed.
         parts: chunks the M probes are split into (>= 1; 2 suits two cores).
-        worker_threads: torch intra-op threads of the worker thread (None: torch's default).
+        worker_threads: torch intra-op threads to set from the worker thread (None: leave torch's
+            setting alone). In torch 2.13's CPU build the setting is process-wide, so two
+            Python threads on two cores want ``torch.set_num_threads(1)`` for the whole process.
         timeout_ms: longest wait in :meth:`end_step` for the reading, ms (None: no limit).
 
     Attributes:
@@ -109,7 +112,7 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
 
     def __init__(self, velocity_fn: Optional[Callable] = None, tau_stab: float = 5.0, probe_time: float = 0.0,
                  num_probes: int = 16, method: str = "auto", seed: Optional[int] = None, *, parts: int = 2,
-                 worker_threads: Optional[int] = 1, timeout_ms: Optional[float] = None, **kwargs):
+                 worker_threads: Optional[int] = None, timeout_ms: Optional[float] = None, **kwargs):
         if isinstance(parts, bool) or not isinstance(parts, int) or not 1 <= parts <= num_probes // 2:
             raise ConfigError(f"parts must be an int in [1, num_probes // 2] (each chunk needs >= 2 probes); got {parts!r}")
         if timeout_ms is not None and not (isinstance(timeout_ms, (int, float)) and math.isfinite(timeout_ms) and timeout_ms > 0):

@@ -94,7 +94,10 @@ def test_fast_generator_keeps_the_buffer_full_and_never_misses(spec, parts):
 def test_slow_generator_misses_are_held_braking_counted_and_resynced(spec, parts):
     # 0.25 s per Gate step for 0.16 s of motion: the buffer must run dry.
     guarded = guarded_toy(spec, parts, fault="slow", slow_s=0.25)
-    result = simulate(guarded, KinematicTracker(), [(0.0, "walk forward")], 1.5, capacity=1)
+    # A gentle brake (1 % of the acceleration limits), so that stopping takes several frames.
+    fraction = 0.01
+    hold = DecelerationHold.for_robot(spec, limit_fraction=fraction)
+    result = simulate(guarded, KinematicTracker(), [(0.0, "walk forward")], 1.5, capacity=1, hold=hold)
     held = result.source == SOURCE_HOLD
     assert result.deadline_misses == int(held.sum()) > 0
     assert sum(n for _, n in result.miss_episodes) == result.deadline_misses
@@ -103,12 +106,13 @@ def test_slow_generator_misses_are_held_braking_counted_and_resynced(spec, parts
     ok = approved_frames(result)
     for frame, src in zip(result.reference, result.source):
         assert src == SOURCE_HOLD or frame.tobytes() in ok
-    # The hold brakes within half the acceleration limits and stays inside the joint limits.
+    # The hold brakes within its share of the acceleration limits and stays inside the joint limits.
     q = result.reference[:, 7:]
     dt = result.period_s
     acc = np.abs(np.diff(q, 2, axis=0)) / dt**2
-    hold_acc = acc[held[2:] & held[1:-1]]
-    assert np.all(hold_acc <= 0.5 * np.asarray(spec.a_max) + 1e-6)
+    hold_acc = acc[held[2:]]  # from the first hold tick on (its braking from the last Gate frame)
+    assert np.all(hold_acc <= fraction * np.asarray(spec.a_max) + 1e-6)
+    assert (np.abs(np.diff(q, axis=0))[held[1:] & held[:-1]] > 0).any(), "no braking was exercised"
     assert np.all(q >= np.asarray(spec.q_min) - 1e-9) and np.all(q <= np.asarray(spec.q_max) + 1e-9)
     # Every frame, the hold and its boundaries included, respects the speed limits.
     assert np.all(np.abs(np.diff(q, axis=0)) / dt <= np.asarray(spec.v_max) + 1e-6)

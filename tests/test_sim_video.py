@@ -44,7 +44,7 @@ def test_overlay_lines_name_the_prompt_command_stage_and_scores():
     text = overlay_lines(6.02, rejected)
     assert text.colour == RED
     assert text.lines[0] == "t  6.02 s  prompt: 'double backflip'"
-    assert text.lines[1] == "ran: fallback 'double backflip'"
+    assert text.lines[1] == "ran: fallback 'stand' (to the nominal pose)"
     assert text.lines[2] == "Gate: REJECTED by semantic stage"
     assert text.lines[3].startswith("d2 1234 > 906")
     # While the Gate waits for a new command it runs "stand" and keeps the rejection on screen.
@@ -125,3 +125,13 @@ def test_video_suffix_is_checked():
     with pytest.raises(ConfigError, match=".mp4 or .gif"):
         writer_for("demo.avi")
     assert writer_for("demo.gif")[0] is GifWriter
+
+
+def test_cli_without_gl_exits_2_with_one_line_before_the_session(tmp_path, monkeypatch, capsys):
+    from flowguard.cli import main
+
+    monkeypatch.setenv("MUJOCO_GL", "osmesa-missing")
+    rc = main(["demo", "--toy", "--video", str(tmp_path / "demo.gif"), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "no usable OpenGL backend" in err
+    assert not (tmp_path / "out" / "sim.json").exists()

@@ -92,7 +92,7 @@ def _run(args) -> int:
 
     gate = default_gate(args.config)
     generator, name = _generator(gate, args)
-    if getattr(args, "sim", False):  # the closed loop in MuJoCo: flowguard/sim/cli.py
+    if getattr(args, "sim", False) or getattr(args, "video", None):  # closed loop in MuJoCo: flowguard/sim/cli.py
         from ..sim.cli import run_sim
 
         return run_sim(args, gate, generator, name, args.config or (REFERENCE_CONFIG if REFERENCE_CONFIG.exists() else None))

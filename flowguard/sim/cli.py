@@ -16,7 +16,7 @@ def add_arguments(p) -> None:
     g.add_argument("--sim", action="store_true",
                    help="track the executed reference in MuJoCo, generation running ahead of a 50 Hz loop")
     g.add_argument("--video", default=None, metavar="PATH",
-                   help="with --sim: render the session offscreen to PATH (.mp4 or .gif)")
+                   help="render the closed-loop session offscreen to PATH (.mp4 or .gif; implies --sim)")
     g.add_argument("--realtime", action="store_true",
                    help="with --sim: pace the loop on the wall clock (default: simulated time, margin measured)")
     g.add_argument("--buffer", type=int, default=3, help="with --sim: approved segments buffered ahead (default 3)")
