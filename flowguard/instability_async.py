@@ -33,7 +33,14 @@ from typing import Any, Callable, List, Optional
 import numpy as np
 
 from .errors import ConfigError
-from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading, _short, _time_of
+from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading
+
+_PENDING = object()  # the hook has started a measurement that end_step must collect
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"[:200]
 
 
 def _set_torch_threads(n: Optional[int]) -> None:
@@ -118,7 +125,6 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         if timeout_ms is not None and not (isinstance(timeout_ms, (int, float)) and math.isfinite(timeout_ms) and timeout_ms > 0):
             raise ConfigError(f"timeout_ms must be a positive number or None; got {timeout_ms!r}")
         self._job: Optional[_Job] = None
-        self._future: Optional[concurrent.futures.Future] = None
         super().__init__(velocity_fn, tau_stab, probe_time, num_probes, method, seed, **kwargs)
         self.parts = int(parts)
         self.timeout_ms = None if timeout_ms is None else float(timeout_ms)
@@ -133,44 +139,36 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         """Start a generation step; a measurement still running from the last one is abandoned."""
         if self._job is not None:
             self._job.abandoned = True
-        self._job, self._future = None, None
+        self._job = None
         super().begin_step()
 
-    def __call__(self, velocity_fn: Callable, z: Any, u: Any, cond: Any = None, v: Any = None) -> None:
-        """The hook: at the first call with ``u >= probe_time``, start the measurement and return."""
-        self._calls += 1
-        if self._reading is not None or self._job is not None:
-            return None
-        try:
-            uval = _time_of(u)
-        except Exception as exc:  # a hook never raises into the generator
-            self._reading = self._failed(float("nan"), f"unreadable ODE time u: {_short(exc)}", 0.0)
-            return None
-        self._last_u = uval
-        if uval < self.probe_time - 1e-9:
-            return None
-        fn = velocity_fn if velocity_fn is not None else self.velocity_fn
+    def _measure(self, fn, z, u, uval, cond, v):
+        """Called by the hook at the probe time: start the measurement and return at once.
+
+        Returns a pending marker that :meth:`end_step` replaces with the reading (the first
+        call under ``method="auto"`` measures here, which calibrates, and returns the reading).
+        """
+        fn = fn if fn is not None else self.velocity_fn
         if self._method is None or fn is None:
-            # First call under "auto": measure here (it calibrates), then split from now on.
-            self._reading = self._measure(velocity_fn, z, u, uval, cond, v)
+            reading = super()._measure(fn, z, u, uval, cond, v)
             if self.sensitivity.calibration_ is not None:
                 self._method = self.sensitivity.calibration_.method
-            return None
+            return reading
         t0 = time.perf_counter()
         try:
             job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), _copy(v), self._split(z), self._chunk_estimators(), t0)
-            self._future = self._pool.submit(job.drain)  # the worker may also find nothing left
-            self._job = job
-        except Exception as exc:
-            self._reading = self._failed(uval, _short(exc), 1e3 * (time.perf_counter() - t0))
-        return None
+            self._pool.submit(job.drain)  # the worker may find nothing left: end_step shares the chunks
+        except Exception as exc:  # a hook never raises into the generator
+            return self._failed(uval, _describe(exc), 1e3 * (time.perf_counter() - t0))
+        self._job = job
+        return _PENDING
 
     def end_step(self) -> InstabilityReading:
         """Finish the measurement (sharing the chunks left), then record it like the serial monitor."""
-        job, future = self._job, self._future
-        if job is not None and self._reading is None:
-            self._reading = self._collect(job, future)
-        self._job, self._future = None, None
+        job = self._job
+        if self._reading is _PENDING:
+            self._reading = self._collect(job)
+        self._job = None
         return super().end_step()
 
     def warm_up(self, z: Any, u: Any, cond: Any = None, v: Any = None, velocity_fn: Optional[Callable] = None) -> str:
@@ -195,21 +193,20 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
                                                    s.dtype, None, s.backend) for _ in range(self.parts)]
         return self._chunks
 
-    def _collect(self, job: _Job, future) -> InstabilityReading:
+    def _collect(self, job: _Job) -> InstabilityReading:
         started = time.perf_counter()
         job.drain()  # the calling thread takes the chunks the worker has not started
         timeout = None if self.timeout_ms is None else max(0.0, self.timeout_ms / 1e3 - (time.perf_counter() - started))
-        if not job.done.wait(timeout):
-            job.abandoned = True
-            return self._failed(job.uval, f"Stage 2 reading late: not complete {self.timeout_ms:.1f} ms after the "
-                                "generator returned", 1e3 * (time.perf_counter() - job.t0))
+        complete = job.done.wait(timeout)
         latency = 1e3 * (time.perf_counter() - job.t0)
-        if self.timeout_ms is not None and 1e3 * (time.perf_counter() - started) > self.timeout_ms:
+        # Late is late, whichever thread computed the chunks: the Gate must not wait for Stage 2.
+        if not complete or (self.timeout_ms is not None and 1e3 * (time.perf_counter() - started) > self.timeout_ms):
+            job.abandoned = True
             return self._failed(job.uval, f"Stage 2 reading late: not complete {self.timeout_ms:.1f} ms after the "
                                 "generator returned", latency)
         for err in job.errors:
             if err is not None:
-                return self._failed(job.uval, _short(err), latency)
+                return self._failed(job.uval, _describe(err), latency)
         if any(r is None for r in job.results):
             return self._failed(job.uval, "Stage 2 reading incomplete: a probe chunk did not run", latency)
         g = np.concatenate([r.g for r in job.results], axis=1)  # (B, M)
