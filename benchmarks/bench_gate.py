@@ -15,6 +15,13 @@ Prints per set-up a markdown table of per-stage latency and the total added by t
 (median and p99, ms) and the ratio gated / bare (medians).
 
     python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2]
+    python benchmarks/bench_gate.py --estimate [--steps 200]
+
+``--estimate`` measures, on one thread and by thread CPU time (which a busy machine inflates far
+less than wall time), the parts of a step: the generator up to its Stage 2 hook, the generator
+after it, Stage 3, all 16 probes in one batch and one chunk of 8; and prints the critical path
+of a gated step on two dedicated cores (a model, not a measurement: no contention for memory
+bandwidth, no thread hand-off cost).
 """
 
 from __future__ import annotations
@@ -61,7 +68,11 @@ def main() -> None:
     parser.add_argument("--setups", default="serial1,serial2,concurrent2",
                         help=f"comma-separated, from {', '.join(SETUPS)}")
     parser.add_argument("--parts", type=int, default=2, help="probe chunks of the concurrent monitor")
+    parser.add_argument("--estimate", action="store_true", help="critical-path model from thread CPU times (see above)")
     args = parser.parse_args()
+    if args.estimate:
+        estimate(args)
+        return
     names = [s.strip() for s in args.setups.split(",") if s.strip()]
     unknown = [s for s in names if s not in SETUPS]
     if unknown:
@@ -132,6 +143,57 @@ def main() -> None:
         print(row("gated step (total)", gated, bare))
         print(row("added by the Gate", np.asarray(gated) - np.asarray(bare)))
         print()
+
+
+def estimate(args) -> None:
+    """Critical path of a gated step on two dedicated cores, from one-thread CPU times."""
+    import torch
+
+    torch.set_num_threads(1)
+    from flowguard.commands.demo import default_gate
+    from flowguard.config import load_generator
+    from flowguard.instability import DirectionalSensitivity
+
+    gate = default_gate()
+    generator = load_generator({"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": args.variant}},
+                               app_dir=ROOT)
+    guarded = gate.wrap(generator, seed=0)  # warm-up resolves Stage 2's method
+    method = gate.instability.sensitivity.calibration_.method if gate.instability.sensitivity.calibration_ else "central-diff"
+    full = DirectionalSensitivity(None, 16, method, seed=0)
+    half = DirectionalSensitivity(None, 8, method, seed=1)
+    emb = gate.encoder.encode(["walk forward"])[0]
+    rows = {k: [] for k in ("pre", "post", "stage3", "probe16", "probe8")}
+    seen = {}
+
+    def hook(fn, z, u, cond, v=None):
+        seen.update(t=time.thread_time(), fn=fn, z=z, u=u, cond=cond, v=v)
+
+    for i in range(args.steps + 10):
+        history = guarded.state.history.tail(int(generator.history_frames))
+        t0 = time.thread_time()
+        seg = generator.sample(history, emb, probe=hook, seed=i)
+        t1 = time.thread_time()
+        gate.kinematic.check(seg.joint_pos, 0.02, prev=history.joint_pos[-2:], root_pos=seg.root_pos,
+                             root_quat_wxyz=seg.root_quat_wxyz)
+        t2 = time.thread_time()
+        full._evaluate(seen["fn"], seen["z"], seen["u"], seen["cond"], None, seen["v"])
+        t3 = time.thread_time()
+        half._evaluate(seen["fn"], seen["z"], seen["u"], seen["cond"], None, seen["v"])
+        t4 = time.thread_time()
+        if i >= 10:
+            for k, x in zip(rows, (seen["t"] - t0, t1 - seen["t"], t2 - t1, t3 - t2, t4 - t3)):
+                rows[k].append(x * 1e3)
+    m = {k: float(np.median(v)) for k, v in rows.items()}
+    bare = m["pre"] + m["post"]
+    serial = bare + m["probe16"] + m["stage3"]
+    concurrent = m["pre"] + max(m["probe8"], m["post"] + m["stage3"] + m["probe8"])
+    print(f"CPU-time parts of a step (median of {args.steps}, ms, one thread): "
+          + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
+    print("| model (two dedicated cores) | ms | ratio to bare |\n|---|---|---|")
+    print(f"| bare step (pre + post) | {bare:.3f} | |")
+    print(f"| gated, serial Stage 2 (+ probe16 + stage3) | {serial:.3f} | {serial / bare:.2f}x |")
+    print(f"| gated, concurrent, 2 chunks (pre + max(probe8, post + stage3 + probe8)) | {concurrent:.3f} | "
+          f"{concurrent / bare:.2f}x |")
 
 
 if __name__ == "__main__":
