@@ -1,8 +1,9 @@
 """The ``flowguard`` command: calibrate | score | demo | replay | evaluate.
 
 Each subcommand lives in ``flowguard/commands/<name>.py`` with ``add_parser(sub)``
-and ``run(args) -> int``. Exit codes: 0 success, 2 usage or input error (one-line
-message on stderr), 1 anything else.
+and ``run(args) -> int``. Exit codes: 0 success, 2 usage or input error (one line
+on stderr: bad arguments, missing, unreadable, binary or non-UTF-8 files, an
+existing file where a folder goes, a bad model path), 1 anything else (a bug).
 """
 
 from __future__ import annotations
@@ -35,9 +36,17 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)  # argparse exits with 2 on usage errors
     try:
         return int(args.func(args) or 0)
-    except (FlowguardError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        print(f"flowguard {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except UnicodeDecodeError as exc:
+        _error(args.command, f"an input file is not UTF-8 text ({exc.reason} at byte {exc.start}); pass a text file")
+    except (FlowguardError, OSError, MemoryError) as exc:
+        # Bad input, missing/unreadable/existing files, a file too large to read: one line, exit 2.
+        text = str(exc).strip().splitlines()
+        _error(args.command, text[0] if text else type(exc).__name__)
+    return 2
+
+
+def _error(command: str, message: str) -> None:
+    print(f"flowguard {command}: error: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,49 +2,15 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Mapping, Optional
 
-from .protocols import Segment
+from .protocols import Segment, StageResult
+
+__all__ = ["STAGES", "Decision", "StageResult"]
 
 STAGES = ("semantic", "generator", "instability", "kinematic", "fallback")
 """Stage names in the order a step runs them ("gate" marks an unexpected error of the Gate itself)."""
-
-
-@dataclass(frozen=True)
-class StageResult:
-    """One stage's verdict within a step.
-
-    Attributes:
-        stage: one of :data:`STAGES`.
-        status: "pass", "reject", "error", "timeout", "disabled" or "skipped".
-        score: the stage's score (d^2 for semantic, R for instability, number of
-            violations for kinematic), None where it has none.
-        threshold: the threshold the score was compared with, or None.
-        latency_ms: wall time spent in the stage, ms.
-        reason: why it did not pass ("" when it passed).
-    """
-
-    stage: str
-    status: str
-    score: Optional[float] = None
-    threshold: Optional[float] = None
-    latency_ms: float = 0.0
-    reason: str = ""
-
-    @property
-    def passed(self) -> bool:
-        return self.status == "pass"
-
-    def to_record(self) -> dict:
-        return {
-            "status": self.status,
-            "score": _json_float(self.score),
-            "threshold": _json_float(self.threshold),
-            "latency_ms": round(self.latency_ms, 4),
-            "reason": self.reason,
-        }
 
 
 @dataclass(frozen=True)
@@ -63,11 +29,20 @@ class Decision:
         reason: why it was rejected ("" when accepted).
         stages: every stage's :class:`StageResult`, keyed by stage name.
         executed: the segment sent to the tracker (generated, fallback or hold).
-        fallback: True when ``executed`` is the fallback interpolation.
-        held: True when the fallback could not be produced or screened and the
-            Gate holds the last safe frame instead.
-        awaiting: True when the user's prompt was already rejected and the Gate
-            runs the fallback command until the prompt changes.
+        fallback: True when ``executed`` is the fallback plan (brake, then
+            interpolate to the nominal pose), screened by Stage 3.
+        held: True when no fallback plan passed Stage 3 and the Gate holds the
+            last executed frame instead (also screened).
+        emergency: True when neither a fallback plan nor a hold passed Stage 3
+            from the executed state: ``executed`` is the full-limit braking plan,
+            which breaks a limit, and the caller must stop the robot by its own
+            means (e-stop, damping). Never set while ``accepted``.
+        awaiting: True when the Gate did not run the user's prompt at this step
+            because it was rejected before: it runs the fallback command
+            (``command``, "stand") until the prompt changes, or, for a
+            non-semantic rejection with ``[fallback] after_rejection = "retry"``,
+            until ``retry_after_steps`` fallback steps have run. ``accepted`` then
+            says whether the *fallback command's* generation passed the stages.
         total_ms: wall time of the whole step, ms.
     """
 
@@ -83,6 +58,7 @@ class Decision:
     fallback: bool = False
     held: bool = False
     awaiting: bool = False
+    emergency: bool = False
     total_ms: float = 0.0
 
     def score(self, stage: str) -> Optional[float]:
@@ -102,6 +78,7 @@ class Decision:
             "fallback": self.fallback,
             "held": self.held,
             "awaiting": self.awaiting,
+            "emergency": self.emergency,
             "executed_frames": self.executed.num_frames,
             "total_ms": round(self.total_ms, 4),
             "stages": {name: result.to_record() for name, result in self.stages.items()},
@@ -109,8 +86,9 @@ class Decision:
 
     def summary_line(self) -> str:
         """One human-readable line: prompt, decision, stage, scores, latency."""
-        verdict = "ACCEPT" if self.accepted else ("HOLD" if self.held else "FALLBACK")
-        parts = [f"{self.step:4d} {self.time_s:6.2f}s {self.prompt[:28]!r:30} {verdict:8}"]
+        verdict = "ACCEPT" if self.accepted else ("E-STOP" if self.emergency else "HOLD" if self.held else "FALLBACK")
+        ran = f"-> {self.command[:12]!r}" if self.command != self.prompt else ""
+        parts = [f"{self.step:4d} {self.time_s:6.2f}s {self.prompt[:28]!r:30} {ran:17} {verdict:8}"]
         parts.append(f"stage={self.stage or '-':11}")
         for name, label in (("semantic", "d2"), ("instability", "R")):
             r = self.stages.get(name)
@@ -123,13 +101,3 @@ class Decision:
             parts.append(f"({self.reason[:90]})")
         return " ".join(parts)
 
-
-def _json_float(x):
-    if x is None:
-        return None
-    x = float(x)
-    if math.isnan(x):
-        return "nan"
-    if math.isinf(x):
-        return "inf" if x > 0 else "-inf"
-    return x

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Iterable, List
 
@@ -40,20 +41,47 @@ class DecisionLog:
         self.close()
 
 
+REQUIRED_FIELDS = {"step": int, "accepted": bool, "stage": (str, type(None)), "fallback": bool, "held": bool,
+                   "awaiting": bool, "total_ms": (int, float), "stages": dict}
+"""Fields every decision record must have (and their JSON types) for :func:`summarize`."""
+
+
 def read_log(path) -> List[dict]:
-    """Records of a decision log; a malformed line raises with its line number."""
+    """Records of a decision log.
+
+    A last line without its newline that does not parse is what a crash in the
+    middle of a write leaves: it is skipped with a warning. Any other malformed
+    line, or a record without the fields :func:`summarize` needs, raises
+    :class:`InputValidationError` with its line number.
+    """
     records = []
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
-            if not line.strip():
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputValidationError(f"{path}: not a UTF-8 decision log ({exc.reason} at byte {exc.start})") from exc
+    lines = text.split("\n")
+    for lineno, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if lineno == len(lines):  # no newline after it: cut off by a crash
+                warnings.warn(f"{path}:{lineno}: skipped a truncated last line (the writer stopped mid-record)",
+                              RuntimeWarning, stacklevel=2)
                 continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise InputValidationError(f"{path}:{lineno}: not a JSON object ({exc.msg})") from exc
-            if not isinstance(record, dict) or "stages" not in record or "accepted" not in record:
-                raise InputValidationError(f"{path}:{lineno}: not a flowguard decision record")
-            records.append(record)
+            raise InputValidationError(f"{path}:{lineno}: not a JSON object ({exc.msg})") from exc
+        if not isinstance(record, dict):
+            raise InputValidationError(f"{path}:{lineno}: not a flowguard decision record")
+        for key, kind in REQUIRED_FIELDS.items():
+            if key not in record:
+                raise InputValidationError(f"{path}:{lineno}: decision record lacks {key!r}")
+            if not isinstance(record[key], kind) or (kind is int and isinstance(record[key], bool)):
+                raise InputValidationError(f"{path}:{lineno}: {key!r} has the wrong type ({type(record[key]).__name__})")
+        for name, stage in record["stages"].items():
+            if not isinstance(stage, dict) or "status" not in stage or not isinstance(stage.get("latency_ms"), (int, float)):
+                raise InputValidationError(f"{path}:{lineno}: stage {name!r} lacks status or latency_ms")
+        records.append(record)
     return records
 
 

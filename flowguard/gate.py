@@ -5,51 +5,80 @@ One step (paper, section III-A and III-D)::
     prompt -> encoder -> Stage 1 (semantic) --reject--> fallback -> Stage 3 -> executed
                              | accept
                              v
-              generator.sample(history, embedding, probe=Stage 2 monitor)
+              generator.sample(history, embedding, probe=this call's Stage 2 probe)
                              | Stage 2 (instability) reads R at the probe time
                              v
-                         Stage 3 (kinematic) --accept--> executed (the generated segment)
+                         Stage 3 (kinematic) --accept--> executed (a private copy of the segment)
 
-Every failure (a rejection, an exception, NaN or inf, a shape mismatch, a stage
-over its time budget, a generator that never called the probe hook) runs the
-fallback. If the fallback itself cannot be produced or fails Stage 3, the Gate
-holds the last safe frame. No configuration lets an error through: the only
-way to skip Stage 1 or Stage 2 is to build the Gate with that stage disabled on
-purpose, and each decision record says so.
+The fail-closed contract (docs/gate.md): every failure (a rejection, an exception
+anywhere in the step, NaN or inf, a shape, dtype or frame-rate mismatch, a stage
+over its time budget, a probe reading that is missing or belongs to another call)
+runs the fallback. Everything executed has passed Stage 3 against the executed
+history: the fallback plan (brake from the executed state, then go to the nominal
+pose), else a braking stop, else a hold. When none passes (a state from which no
+stop stays inside the limits) the decision says ``emergency=True``. No
+configuration lets an error through: the only way to skip Stage 1 or Stage 2 is
+to build the Gate with that stage disabled on purpose, each decision record says
+so, and Stage 3 cannot be disabled.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import os
+import queue
+import threading
 import time
 import warnings
 from collections import OrderedDict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any, Callable, Mapping, Optional, Union
 
 import numpy as np
 
-from .decision import Decision, StageResult
-from .errors import ConfigError, FlowguardError, StageTimeoutError
+from . import defaults
+from .config import LIMIT_CHECKS, GateConfig, file_sha256, parse_config
+from .decision import Decision
+from .errors import CalibrationFileError, ConfigError, FlowguardError, StageTimeoutError
 from .fallback import StandFallback
-from .protocols import Segment, has_velocity_field
+from .protocols import Segment, StageResult, as_fps, has_velocity_field, same_fps
+from .stages import _describe, _ms, instability_result, kinematic_result, semantic_result
 
 
 @dataclass(frozen=True)
 class StageBudgets:
-    """Per-stage wall-time budgets, ms. None means no budget.
+    """Per-stage wall-time budgets, ms (finite and > 0). None: see below.
 
     A stage that returns after its budget is a rejection: its result arrived too
     late for the real-time loop. The generator budget is also enforced while it
     runs (a watchdog thread), since a hung generator would otherwise stall the
-    loop; a generator that overran is not called again until ``reset()``.
+    loop; a generator that did not return in time is not called again until
+    ``reset()``. ``generator_ms=None`` means the stream rate: one step's motion
+    time, ``future_frames / fps`` (160 ms for 8 frames at 50 fps), since a
+    generator slower than the motion it produces cannot keep a robot fed. The
+    other stages have no budget when None.
     """
 
     semantic_ms: Optional[float] = None
     generator_ms: Optional[float] = None
     instability_ms: Optional[float] = None
     kinematic_ms: Optional[float] = None
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+                    np.isfinite(value) and value > 0):
+                raise ConfigError(f"budget {f.name} must be a finite number of ms > 0; got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+
+    def for_generator(self, generator) -> "StageBudgets":
+        """These budgets with ``generator_ms`` filled from the generator's stream rate when None."""
+        if self.generator_ms is not None:
+            return self
+        step_ms = defaults.GENERATOR_BUDGET_FACTOR * 1e3 * int(generator.future_frames) / float(generator.fps)
+        return replace(self, generator_ms=step_ms)
 
 
 class _Rejection(Exception):
@@ -60,27 +89,31 @@ class _Rejection(Exception):
         self.result = result
 
 
-def _describe(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"
-
-
 class Gate:
     """The 3-stage safety gate.
 
     Args:
-        semantic: a fitted and calibrated :class:`~flowguard.MahalanobisScorer`
-            (anything with ``decide(X)``), or None to run without Stage 1.
+        semantic: Stage 1, a :class:`~flowguard.protocols.SemanticStage` (a fitted and
+            calibrated :class:`~flowguard.MahalanobisScorer`), or None to run without it.
         encoder: the text encoder the scorer was calibrated with (``encode``,
-            ``name``, ``dim``); required with ``semantic``. The generator also
-            receives its embeddings.
-        instability: an :class:`~flowguard.InstabilityMonitor`, or None to run
-            without Stage 2 (the decision record says "disabled").
-        kinematic: a :class:`~flowguard.KinematicScreen`; always required.
+            ``name``, ``dim``); required. The generator also receives its embeddings.
+        instability: Stage 2, an :class:`~flowguard.protocols.InstabilityStage` (an
+            :class:`~flowguard.InstabilityMonitor`) used as the template of each session's
+            own monitor (``wrap()`` calls its ``fresh()``), or None to run without Stage 2.
+        kinematic: Stage 3, a :class:`~flowguard.protocols.KinematicStage` (a
+            :class:`~flowguard.KinematicScreen`) with every limit check; always required.
         fallback: the :class:`~flowguard.fallback.StandFallback`; by default the
-            kinematic screen's nominal pose.
+            kinematic screen's nominal pose and limits.
         budgets: per-stage time budgets.
-        embedding_cache: prompts whose embeddings are kept (streaming repeats the
-            same prompt at every step; encoding is the slowest part of Stage 1).
+        embedding_cache: prompts whose embeddings a session keeps.
+        max_prompt_chars: longer prompts are rejected before anything is encoded or cached.
+        after_rejection: "await" or "retry", the policy after a non-semantic rejection
+            (see :class:`~flowguard.config.FallbackConfig`).
+        retry_after_steps: fallback-command steps before a "retry".
+
+    Raises:
+        ConfigError: a missing stage, a screen without every limit check, a nominal
+            pose outside the limits, or a value out of range.
     """
 
     def __init__(
@@ -92,31 +125,136 @@ class Gate:
         *,
         encoder=None,
         budgets: Optional[StageBudgets] = None,
-        embedding_cache: int = 256,
+        embedding_cache: int = defaults.EMBEDDING_CACHE,
+        max_prompt_chars: int = defaults.MAX_PROMPT_CHARS,
+        after_rejection: str = defaults.AFTER_REJECTION,
+        retry_after_steps: int = defaults.RETRY_AFTER_STEPS,
     ):
         if kinematic is None:
             raise ConfigError("Gate needs a kinematic screen (Stage 3 is the last line of defence and cannot be disabled)")
+        missing = [c for c in LIMIT_CHECKS if c not in tuple(getattr(kinematic, "checks", ()))]
+        if missing:
+            raise ConfigError(f"the Gate's kinematic screen must run every limit check; {missing} missing "
+                              "(Stage 3 cannot be disabled)")
         if encoder is None:
             raise ConfigError("Gate needs a text encoder: the generator is conditioned on its embeddings")
+        if instability is not None and not callable(getattr(instability, "fresh", None)):
+            raise ConfigError("instability must be an InstabilityStage with fresh() (e.g. an InstabilityMonitor)")
+        if after_rejection not in ("await", "retry"):
+            raise ConfigError(f"after_rejection must be 'await' or 'retry'; got {after_rejection!r}")
+        for name, value, lower in (("embedding_cache", embedding_cache, 0), ("max_prompt_chars", max_prompt_chars, 1),
+                                   ("retry_after_steps", retry_after_steps, 1)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lower:
+                raise ConfigError(f"{name} must be an int >= {lower}; got {value!r}")
+        spec = kinematic.spec
         self.semantic = semantic
         self.encoder = encoder
         self.instability = instability
         self.kinematic = kinematic
-        self.fallback = fallback if fallback is not None else StandFallback.for_robot(kinematic.spec)
-        self.budgets = budgets or StageBudgets()
+        self.fallback = fallback if fallback is not None else StandFallback.for_robot(spec)
+        q = self.fallback.nominal_q
+        if q.shape != (len(spec.joint_names),):
+            raise ConfigError(f"fallback nominal pose has {q.shape[0]} joints; the robot has {len(spec.joint_names)}")
+        outside = np.flatnonzero((q < np.asarray(spec.q_min)) | (q > np.asarray(spec.q_max)))
+        if len(outside):
+            j = int(outside[0])
+            raise ConfigError(f"fallback nominal pose is outside the robot's position limits at "
+                              f"{spec.joint_names[j]} ({q[j]:.6g} rad)")
+        self.budgets = budgets if budgets is not None else StageBudgets()
         self.embedding_cache = int(embedding_cache)
+        self.max_prompt_chars = int(max_prompt_chars)
+        self.after_rejection = after_rejection
+        self.retry_after_steps = int(retry_after_steps)
         self.generator_spec: Optional[dict] = None
+        self.config: Optional[GateConfig] = None
 
     @classmethod
-    def from_config(cls, config: Union[str, os.PathLike, Mapping[str, Any]]) -> "Gate":
-        """Build a Gate from a TOML file or a dict (see :mod:`flowguard.config`)."""
-        from .config import build_gate
+    def from_config(cls, config: Union[str, os.PathLike, Mapping[str, Any], GateConfig],
+                    base_dir: Optional[os.PathLike] = None) -> "Gate":
+        """Build a Gate from a TOML file, a dict or a :class:`~flowguard.config.GateConfig`.
 
-        return build_gate(config)
+        A config file is trusted input (``[generator] factory`` is code); see
+        :mod:`flowguard.config`. Every value is checked here, before anything runs.
+
+        Raises:
+            ConfigError: a bad value; CalibrationFileError: a calibration file that
+                is missing, corrupted or does not match ``calibration_sha256``.
+        """
+        return _build(parse_config(config, base_dir))
 
     def wrap(self, generator, **kwargs) -> "GuardedGenerator":
-        """Guard ``generator`` (a :class:`~flowguard.protocols.MotionGenerator`)."""
+        """Guard ``generator`` (a :class:`~flowguard.protocols.MotionGenerator`) in a new session."""
         return GuardedGenerator(self, generator, **kwargs)
+
+
+def _build(cfg: GateConfig) -> Gate:
+    from .encoders import get_encoder
+    from .kinematic import KinematicScreen
+    from .robot import RobotSpec
+
+    sem = cfg.semantic
+    try:
+        encoder = get_encoder(sem.encoder, **sem.encoder_kwargs)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, FlowguardError):
+            raise
+        raise ConfigError(f"[semantic] encoder {sem.encoder!r} with encoder_kwargs failed: {_describe(exc)}") from exc
+    scorer = None
+    if sem.enabled:
+        from .semantic import MahalanobisScorer
+
+        if sem.calibration_sha256 is not None:
+            try:
+                digest = file_sha256(sem.calibration)
+            except OSError as exc:
+                raise CalibrationFileError(f"cannot read calibration file {sem.calibration}: {exc}") from exc
+            if digest != sem.calibration_sha256.lower():
+                raise CalibrationFileError(
+                    f"calibration file {sem.calibration} has sha256 {digest}, but the config pins "
+                    f"{sem.calibration_sha256}; re-run flowguard calibrate or update calibration_sha256")
+        scorer = MahalanobisScorer.load(sem.calibration, encoder_name=encoder.name, dim=encoder.dim)
+        if sem.accept is not None:
+            rethreshold = getattr(scorer, "with_accept", None)
+            if rethreshold is None:
+                raise ConfigError("[semantic] accept needs a calibration file that stores its calibration scores")
+            scorer = rethreshold(float(sem.accept))
+
+    ins = cfg.instability
+    monitor = None
+    if ins.enabled:
+        from .instability import InstabilityMonitor
+
+        monitor = InstabilityMonitor(tau_stab=ins.tau_stab, probe_time=ins.probe_time, num_probes=ins.num_probes,
+                                     method=ins.method, seed=ins.seed, delta=ins.delta)
+
+    kin = cfg.kinematic
+    if kin.robot == "g1":
+        spec = RobotSpec.g1(limits_dir=kin.limits_dir)
+    else:
+        robot = kin.robot if os.path.isabs(kin.robot) else os.path.join(cfg.base_dir, kin.robot)
+        spec = RobotSpec.from_urdf(robot)
+    checks = tuple(kin.checks)
+    collision = kin.collision
+    if collision == "none":
+        checks = tuple(c for c in checks if c != "self_collision")
+        collision = defaults.COLLISION
+    screen = KinematicScreen(spec, checks=checks, collision=collision, margin=kin.margin)
+
+    fb = cfg.fallback
+    nominal = np.asarray(fb.nominal_pose if fb.nominal_pose is not None else spec.nominal_q, dtype=float)
+    if nominal.shape != (len(spec.joint_names),):
+        raise ConfigError(f"[fallback] nominal_pose needs {len(spec.joint_names)} joint angles, got {nominal.shape[0]}")
+    fallback = StandFallback.for_robot(
+        spec, nominal_q=nominal, nominal_root_height=fb.nominal_root_height,
+        prompt=fb.prompt, frames=fb.interpolation_frames, limit_fraction=fb.limit_fraction,
+    )
+    budgets = StageBudgets(**{f.name: getattr(cfg.budgets, f.name) for f in fields(cfg.budgets)})
+    gate = Gate(semantic=scorer, instability=monitor, kinematic=screen, fallback=fallback, encoder=encoder,
+                budgets=budgets, max_prompt_chars=sem.max_prompt_chars,
+                after_rejection=fb.after_rejection, retry_after_steps=fb.retry_after_steps)
+    gate.generator_spec = cfg.to_dict()["generator"]
+    gate.config = cfg
+    return gate
 
 
 @dataclass(frozen=True)
@@ -129,43 +267,89 @@ class StreamState:
             differences across the boundary).
         step: index of the next step.
         time_s: session time, s (executed frames / fps).
-        awaiting: the prompt that was rejected, while the Gate waits for a new
-            command; None otherwise.
+        awaiting: the prompt that was rejected, while the Gate runs the fallback
+            command instead of it; None otherwise.
+        retry_in: with ``after_rejection = "retry"`` after a non-semantic
+            rejection, the fallback-command steps left before ``awaiting`` is
+            tried again; None while awaiting a new command.
     """
 
     history: Segment
     step: int = 0
     time_s: float = 0.0
     awaiting: Optional[str] = None
+    retry_in: Optional[int] = None
+
+
+class _Watchdog:
+    """Runs the generator in a daemon worker thread and stops waiting after the budget.
+
+    A worker that overran is abandoned (it cannot be stopped from here); being a
+    daemon, it never keeps the process from exiting.
+    """
+
+    def __init__(self):
+        self._jobs: "queue.Queue" = queue.Queue()
+        self._thread = threading.Thread(target=self._work, name="flowguard-generator", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            fn, box, done = self._jobs.get()
+            try:
+                box.append((True, fn()))
+            except BaseException as exc:  # handed to the caller, which fails closed
+                box.append((False, exc))
+            done.set()
+
+    def call(self, fn: Callable[[], Any], timeout_s: float):
+        box: list = []
+        done = threading.Event()
+        self._jobs.put((fn, box, done))
+        if not done.wait(timeout_s):
+            raise TimeoutError
+        ok, value = box[0]
+        if not ok:
+            raise value
+        return value
 
 
 class GuardedGenerator:
-    """A generator wrapped by a :class:`Gate`, for streaming sessions.
+    """A generator wrapped by a :class:`Gate`: one streaming session.
 
     Args:
         gate: the Gate.
         generator: the generator to guard.
-        history: the starting frames; by default ``generator.initial_history()``
-            when it has one, else the nominal pose held for two frames.
+        history: the starting frames (at the generator's fps); by default
+            ``generator.initial_history()`` when it has one, else the nominal pose
+            held for two frames.
         seed: base seed; step ``k`` samples with ``seed + k`` (reproducible).
         log: an optional :class:`~flowguard.decision_log.DecisionLog`.
         warm_up: run one discarded generation with the fallback command at
             construction, so that lazy initialisation (model kernels, Stage 2's
             ``method="auto"`` calibration) does not land inside the first
             real-time step.
+
+    Attributes:
+        monitor: this session's own Stage 2 monitor (None without Stage 2).
+        budgets: the Gate's budgets with the generator default filled in.
     """
 
     def __init__(self, gate: Gate, generator, *, history: Optional[Segment] = None, seed: int = 0, log=None,
                  warm_up: bool = True):
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ConfigError(f"seed must be an int >= 0; got {seed!r}")
         self.gate = gate
         self.generator = generator
         self.seed = int(seed)
         self.log = log
         self._check_compatible()
+        self.budgets = gate.budgets.for_generator(generator)
+        self.monitor = gate.instability.fresh() if gate.instability is not None else None
         self._embeddings: "OrderedDict[str, np.ndarray]" = OrderedDict()
-        self._executor: Optional[concurrent.futures.ThreadPoolExecutor] = None
+        self._watchdog: Optional[_Watchdog] = None
         self._generator_ok = True
-        self.state = StreamState(history=history if history is not None else self._initial_history())
+        self.state = StreamState(history=self._checked_history(history))
         # The fallback command must be ready before the session starts (this also loads the encoder).
         self._embed(self.gate.fallback.prompt)
         if warm_up:
@@ -183,19 +367,36 @@ class GuardedGenerator:
         for attr in ("history_frames", "future_frames", "fps"):
             if not hasattr(self.generator, attr):
                 raise ConfigError(f"generator lacks {attr!r}: see flowguard.protocols.MotionGenerator")
+        for attr, lower in (("history_frames", 0), ("future_frames", 1)):
+            value = getattr(self.generator, attr)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lower:
+                raise ConfigError(f"generator {attr} must be an int >= {lower}; got {value!r}")
+        try:
+            as_fps(self.generator.fps, "generator fps")
+        except FlowguardError as exc:
+            raise ConfigError(str(exc)) from exc
         dim = getattr(self.generator, "embedding_dim", None)
         if dim is not None and int(dim) != int(self.gate.encoder.dim):
             raise ConfigError(f"generator expects {dim}-d embeddings but the encoder {self.gate.encoder.name!r} gives {self.gate.encoder.dim}-d")
         if self.gate.instability is not None and not has_velocity_field(self.generator):
             raise ConfigError("Stage 2 is enabled but the generator has no velocity(z, u, cond); disable Stage 2 for it explicitly")
 
-    def _initial_history(self) -> Segment:
-        make = getattr(self.generator, "initial_history", None)
-        if callable(make):
-            history = make()
-        else:
-            fb = self.gate.fallback
-            history = Segment.hold(fb.nominal_q, [0.0, 0.0, fb.nominal_root_height], [1.0, 0.0, 0.0, 0.0], 2, float(self.generator.fps))
+    def _checked_history(self, history: Optional[Segment]) -> Segment:
+        if history is None:
+            make = getattr(self.generator, "initial_history", None)
+            if callable(make):
+                history = make()
+            else:
+                fb = self.gate.fallback
+                history = Segment.hold(fb.nominal_q, [0.0, 0.0, fb.nominal_root_height], [1.0, 0.0, 0.0, 0.0], 2,
+                                       float(self.generator.fps))
+        if not isinstance(history, Segment) or history.num_frames == 0 or not history.is_finite():
+            raise ConfigError("the starting history must be a finite flowguard Segment with at least one frame")
+        if not same_fps(history.fps, self.generator.fps):
+            raise ConfigError(f"the starting history runs at {history.fps} fps; the generator at {self.generator.fps}")
+        if history.num_joints != len(self.gate.kinematic.spec.joint_names):
+            raise ConfigError(f"the starting history has {history.num_joints} joints; the robot "
+                              f"{len(self.gate.kinematic.spec.joint_names)}")
         return history
 
     def warm_up(self) -> None:
@@ -204,14 +405,11 @@ class GuardedGenerator:
         Nothing is executed or logged and the session state is unchanged. A
         failure here is only a warning: every real step is still gated.
         """
-        monitor = self.gate.instability
+        monitor = self.monitor
         history = self.state.history.tail(int(self.generator.history_frames))
         try:
-            if monitor is not None:
-                monitor.begin_step()
-            self.generator.sample(history, self._embed(self.gate.fallback.prompt), probe=monitor, seed=self.seed)
-            if monitor is not None:
-                monitor.end_step()
+            probe = monitor.begin_step() if monitor is not None else None
+            self.generator.sample(history, self._embed(self.gate.fallback.prompt), probe=probe, seed=self.seed)
         except Exception as exc:  # the real steps will reject whatever broke here
             warnings.warn(f"flowguard: generator warm-up failed ({_describe(exc)})", RuntimeWarning, stacklevel=2)
         finally:
@@ -219,13 +417,18 @@ class GuardedGenerator:
                 monitor.reset()
 
     def reset(self, history: Optional[Segment] = None) -> None:
-        """Start a new session (and trust a generator that overran again)."""
+        """Start a new session: new history, this session's monitor reset, the generator trusted again."""
+        if not self._generator_ok and self.gate.instability is not None:
+            # An abandoned call may still be inside the old monitor: start from a fresh one.
+            self.monitor = self.gate.instability.fresh()
+        elif self.monitor is not None:
+            self.monitor.reset()
         self._generator_ok = True
-        self.state = StreamState(history=history if history is not None else self._initial_history())
+        self.state = StreamState(history=self._checked_history(history))
 
     # -- one step --------------------------------------------------------------------------------
     def step(self, prompt: str, state: Optional[StreamState] = None) -> Decision:
-        """Run one step for ``prompt`` and return the decision.
+        """Run one step for ``prompt`` and return the decision (never raises for a fault).
 
         Args:
             prompt: the user's current command.
@@ -234,12 +437,14 @@ class GuardedGenerator:
         """
         state = state if state is not None else self.state
         t_start = time.perf_counter()
-        awaiting = state.awaiting is not None and prompt == state.awaiting
+        awaiting = (state.awaiting is not None and prompt == state.awaiting
+                    and not (state.retry_in is not None and state.retry_in <= 0))
         command = self.gate.fallback.prompt if awaiting else prompt
         stages: dict = {}
         rejection: Optional[StageResult] = None
         try:
             segment = self._generate(command, state, stages)
+            history = Segment.concat([state.history, segment]).tail(self._keep())
             decision_kw = dict(accepted=True, stage=None, reason="", executed=segment)
         except _Rejection as rej:
             rejection = rej.result
@@ -247,34 +452,49 @@ class GuardedGenerator:
             rejection = StageResult("gate", "error", reason=f"unexpected error in the Gate: {_describe(exc)}")
         if rejection is not None:
             stages[rejection.stage] = rejection
-            executed, fb_result, held = self._fallback(state)
+            executed, fb_result, kind = self._fallback(state)
             stages["fallback"] = fb_result
+            try:
+                history = Segment.concat([state.history, executed]).tail(self._keep())
+            except Exception:  # cannot happen (the fallback runs at the history's rate); never crash the loop
+                history = executed.tail(self._keep())
             decision_kw = dict(
-                accepted=False, stage=rejection.stage, reason=rejection.reason,
-                executed=executed, fallback=not held, held=held,
+                accepted=False, stage=rejection.stage, reason=rejection.reason, executed=executed,
+                fallback=kind == "plan", held=kind in ("stop", "hold"), emergency=kind == "emergency",
             )
-        total_ms = (time.perf_counter() - t_start) * 1e3
         decision = Decision(
-            step=state.step, time_s=state.time_s, prompt=str(prompt), command=str(command),
-            stages=stages, awaiting=awaiting, total_ms=total_ms, **decision_kw,
+            step=state.step, time_s=state.time_s, prompt=self._recorded(prompt), command=self._recorded(command),
+            stages=stages, awaiting=awaiting, total_ms=_ms(t_start), **decision_kw,
         )
-        self.state = self._advance(state, decision, prompt)
+        self.state = self._advance(state, decision, prompt, history)
         if self.log is not None:
             self.log.write(decision)
         return decision
 
-    def _advance(self, state: StreamState, decision: Decision, prompt: str) -> StreamState:
-        keep = max(int(self.generator.history_frames), 2)
-        history = Segment.concat([state.history, decision.executed]).tail(keep)
-        if decision.accepted:
-            awaiting = None if not decision.awaiting else state.awaiting
+    def _keep(self) -> int:
+        return max(int(self.generator.history_frames), 2)
+
+    def _recorded(self, prompt) -> str:
+        """The prompt as decisions record it: over-long prompts cut (the record says how long)."""
+        text = prompt if isinstance(prompt, str) else repr(prompt)[:200]
+        cap = self.gate.max_prompt_chars
+        return text if len(text) <= cap else f"{text[:cap]}... ({len(text)} characters)"
+
+    def _advance(self, state: StreamState, decision: Decision, prompt: str, history: Segment) -> StreamState:
+        awaiting, retry_in = state.awaiting, state.retry_in
+        if decision.awaiting:  # a fallback-command step (whether or not it passed) counts towards a retry
+            if retry_in is not None:
+                retry_in -= 1
+        elif decision.accepted:
+            awaiting, retry_in = None, None
         else:
             awaiting = prompt
+            retry = self.gate.after_rejection == "retry" and decision.stage != "semantic"
+            retry_in = self.gate.retry_after_steps if retry else None
         return StreamState(
-            history=history,
-            step=state.step + 1,
+            history=history, step=state.step + 1,
             time_s=state.time_s + decision.executed.num_frames / float(decision.executed.fps),
-            awaiting=awaiting,
+            awaiting=awaiting, retry_in=retry_in,
         )
 
     def _generate(self, command: str, state: StreamState, stages: dict) -> Segment:
@@ -283,32 +503,31 @@ class GuardedGenerator:
         self._stage_kinematic(segment, state, stages)
         return segment
 
-    def _stage_semantic(self, command: str, stages: dict) -> np.ndarray:
+    def _stage_semantic(self, command, stages: dict) -> np.ndarray:
         gate = self.gate
         t0 = time.perf_counter()
+        if not isinstance(command, str):
+            raise _Rejection(StageResult("semantic", "reject", latency_ms=_ms(t0),
+                                         reason=f"prompt must be a string, got {type(command).__name__}"))
+        if len(command) > gate.max_prompt_chars:
+            raise _Rejection(StageResult("semantic", "reject", latency_ms=_ms(t0),
+                                         reason=f"prompt of {len(command)} characters is over the "
+                                                f"{gate.max_prompt_chars}-character limit"))
         try:
             embedding = self._embed(command)
         except Exception as exc:  # fail closed: any encoder failure is a rejection
             raise _Rejection(StageResult("semantic", "error", latency_ms=_ms(t0), reason=f"encoder failed: {_describe(exc)}"))
         if gate.semantic is None:
-            stages["semantic"] = StageResult("semantic", "disabled", latency_ms=_ms(t0), reason="Stage 1 disabled by configuration")
             if not np.isfinite(embedding).all():
                 raise _Rejection(StageResult("semantic", "reject", latency_ms=_ms(t0), reason="non-finite text embedding"))
+            stages["semantic"] = StageResult("semantic", "disabled", latency_ms=_ms(t0), reason="Stage 1 disabled by configuration")
             return embedding
-        try:
-            verdict = gate.semantic.decide(embedding[None, :])
-            accepted = bool(np.asarray(verdict.accepted)[0])
-            score = float(np.asarray(verdict.score)[0])
-            threshold = float(verdict.threshold)
-            why = verdict.reasons[0] if getattr(verdict, "reasons", None) else ""
-        except Exception as exc:
-            raise _Rejection(StageResult("semantic", "error", latency_ms=_ms(t0), reason=f"Stage 1 failed: {_describe(exc)}"))
-        latency = _ms(t0)
-        if not accepted:
-            raise _Rejection(StageResult("semantic", "reject", score, threshold, latency,
-                                         why or f"out of distribution: d2 {score:.2f} > {threshold:.2f}"))
-        self._check_budget("semantic", gate.budgets.semantic_ms, latency, score, threshold)
-        stages["semantic"] = StageResult("semantic", "pass", score, threshold, latency)
+        result = semantic_result(gate.semantic, embedding)
+        result = replace(result, latency_ms=_ms(t0))
+        if not result.passed:
+            raise _Rejection(result)
+        self._check_budget(result, self.budgets.semantic_ms)
+        stages["semantic"] = result
         return embedding
 
     def _embed(self, command: str) -> np.ndarray:
@@ -316,10 +535,13 @@ class GuardedGenerator:
         if cached is not None:
             self._embeddings.move_to_end(command)
             return cached
-        out = np.asarray(self.gate.encoder.encode([command]), dtype=np.float32)
+        out = np.asarray(self.gate.encoder.encode([command]))
+        if out.dtype.kind not in "fiu":
+            raise FlowguardError(f"encoder returned dtype {out.dtype}; expected real numbers")
+        out = out.astype(np.float32)
         if out.ndim != 2 or out.shape[0] != 1:
             raise FlowguardError(f"encoder returned shape {out.shape} for one prompt; expected (1, {self.gate.encoder.dim})")
-        embedding = out[0]
+        embedding = out[0].copy()
         embedding.setflags(write=False)
         if np.isfinite(embedding).all() and self.gate.embedding_cache > 0:
             self._embeddings[command] = embedding
@@ -328,117 +550,150 @@ class GuardedGenerator:
         return embedding
 
     def _stage_generator(self, embedding: np.ndarray, state: StreamState, stages: dict) -> Segment:
-        gate = self.gate
-        monitor = gate.instability
+        monitor = self.monitor
         if not self._generator_ok:
             raise _Rejection(StageResult("generator", "error", reason="generator overran its budget earlier and is not trusted until reset()"))
         history = state.history.tail(int(self.generator.history_frames))
         seed = self.seed + state.step
-        if monitor is not None:
-            monitor.begin_step()
+        probe = monitor.begin_step() if monitor is not None else None
         t0 = time.perf_counter()
         try:
-            segment = self._call_generator(history, embedding, monitor, seed)
+            segment = self._call_generator(history, embedding, probe, seed)
         except StageTimeoutError as exc:
             self._generator_ok = False
             raise _Rejection(StageResult("generator", "timeout", latency_ms=_ms(t0), reason=str(exc)))
         except Exception as exc:
             raise _Rejection(StageResult("generator", "error", latency_ms=_ms(t0), reason=f"generator raised {_describe(exc)}"))
+        finally:
+            # Close this call's probe whatever happened: a late call on it is never read.
+            reading = monitor.end_step(probe) if monitor is not None else None
         total = _ms(t0)
         probe_ms = 0.0
         if monitor is not None:
-            probe_ms = self._stage_instability(monitor, stages)
+            result = instability_result(reading, monitor.tau_stab)
+            if not result.passed:
+                raise _Rejection(result)
+            self._check_budget(result, self.budgets.instability_ms)
+            stages["instability"] = result
+            probe_ms = result.latency_ms
         else:
             stages["instability"] = StageResult("instability", "disabled", reason="Stage 2 disabled by configuration")
-        gen_ms = max(total - probe_ms, 0.0)
-        self._check_budget("generator", gate.budgets.generator_ms, gen_ms, None, None)
-        problem = _segment_problem(segment, self.generator, gate.kinematic.spec)
+        gen = StageResult("generator", "pass", latency_ms=max(total - probe_ms, 0.0))
+        self._check_budget(gen, self.budgets.generator_ms)
+        if isinstance(segment, Segment):
+            # A private copy first: every check below, Stage 3 and the tracker see these frames,
+            # whatever the generator does to its own arrays later (views, ring buffers, threads).
+            segment = Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, segment.fps)
+        problem = _segment_problem(segment, self.generator, self.gate.kinematic.spec, state.history)
         if problem:
-            raise _Rejection(StageResult("generator", "reject", latency_ms=gen_ms, reason=problem))
-        stages["generator"] = StageResult("generator", "pass", latency_ms=gen_ms)
-        return segment
+            raise _Rejection(replace(gen, status="reject", reason=problem))
+        stages["generator"] = gen
+        # At the stream's exact rate (within FPS_RTOL of it), so joining it to the history cannot fail.
+        return Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, state.history.fps)
 
-    def _call_generator(self, history, embedding, monitor, seed) -> Segment:
-        budget = self.gate.budgets.generator_ms
-        call = lambda: self.generator.sample(history, embedding, probe=monitor, seed=seed)  # noqa: E731
-        if budget is None:
-            return call()
-        if self._executor is None:
-            self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="flowguard-generator")
-        future = self._executor.submit(call)
+    def _call_generator(self, history, embedding, probe, seed) -> Segment:
+        budget = self.budgets.generator_ms
+        if self._watchdog is None:
+            self._watchdog = _Watchdog()
         try:
-            return future.result(timeout=budget / 1e3)
-        except concurrent.futures.TimeoutError:
-            # The worker cannot be stopped from here; abandon it and never call the generator again
-            # in this session, so a late result or probe call cannot leak into a later step.
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = None
-            raise StageTimeoutError("generator", f"generator did not return within its {budget:.1f} ms budget")
-
-    def _stage_instability(self, monitor, stages: dict) -> float:
-        try:
-            reading = monitor.end_step()
-        except Exception as exc:
-            raise _Rejection(StageResult("instability", "error", reason=f"Stage 2 failed: {_describe(exc)}"))
-        latency = float(getattr(reading, "latency_ms", 0.0) or 0.0)
-        tau = float(monitor.tau_stab)
-        if not reading.probed:
-            raise _Rejection(StageResult("instability", "error", None, tau, latency,
-                                         "the generator never called the Stage 2 probe hook"))
-        R = float(reading.R)
-        if reading.error:
-            raise _Rejection(StageResult("instability", "error", R, tau, latency, f"Stage 2 failed: {reading.error}"))
-        if reading.nonfinite or not np.isfinite(R):
-            raise _Rejection(StageResult("instability", "reject", R, tau, latency, "non-finite velocity field or latent (R = inf)"))
-        if reading.triggered or R > tau:
-            raise _Rejection(StageResult("instability", "reject", R, tau, latency, f"generation unstable: R {R:.3f} > tau_stab {tau:.3f}"))
-        self._check_budget("instability", self.gate.budgets.instability_ms, latency, R, tau)
-        stages["instability"] = StageResult("instability", "pass", R, tau, latency)
-        return latency
+            return self._watchdog.call(lambda: self.generator.sample(history, embedding, probe=probe, seed=seed),
+                                       budget / 1e3)
+        except TimeoutError:
+            # Abandon the worker and never call the generator again in this session, so a late
+            # result cannot leak into a later step (its probe is closed by the caller).
+            self._watchdog = None
+            raise StageTimeoutError("generator", f"generator did not return within its {budget:.1f} ms budget") from None
 
     def _stage_kinematic(self, segment: Segment, state: StreamState, stages: dict) -> None:
-        result = self._screen(segment, state.history, "kinematic")
+        result = kinematic_result(self.gate.kinematic, segment, state.history)
         if not result.passed:
             raise _Rejection(result)
-        self._check_budget("kinematic", self.gate.budgets.kinematic_ms, result.latency_ms, result.score, result.threshold)
+        stuck = self._unstoppable(Segment.concat([state.history.tail(2), segment]))
+        if stuck:
+            raise _Rejection(replace(result, status="reject", score=1.0, reason=stuck))
+        self._check_budget(result, self.budgets.kinematic_ms)
         stages["kinematic"] = result
 
-    def _screen(self, segment: Segment, history: Segment, stage: str) -> StageResult:
-        t0 = time.perf_counter()
-        try:
-            report = self.gate.kinematic.check(
-                segment.joint_pos, 1.0 / float(segment.fps), prev=history.joint_pos[-2:],
-                root_pos=segment.root_pos, root_quat_wxyz=segment.root_quat_wxyz,
-            )
-            ok = bool(report.ok)
-            n_viol = float(getattr(report, "num_violations", 0 if ok else 1))
-            reason = "" if ok else (report.reason or "kinematic screen failed")
-        except Exception as exc:
-            return StageResult(stage, "error", latency_ms=_ms(t0), reason=f"Stage 3 failed: {_describe(exc)}")
-        return StageResult(stage, "pass" if ok else "reject", n_viol, 0.0, _ms(t0), reason)
+    def _unstoppable(self, history: Segment) -> str:
+        """Why no fallback could stop the robot inside its position limits after ``history`` ("" if one can).
 
-    def _check_budget(self, stage: str, budget: Optional[float], latency: float, score, threshold) -> None:
-        if budget is not None and latency > budget:
-            raise _Rejection(StageResult(stage, "timeout", score, threshold, latency,
-                                         f"{stage} took {latency:.2f} ms, over its {budget:.2f} ms budget"))
+        Braking at the full acceleration limit from the last two frames' velocity; a
+        segment that ends in such a state would leave the Gate with nothing safe to run.
+        """
+        spec = self.gate.kinematic.spec
+        if history.num_frames < 2 or self.gate.fallback.a_max is None:
+            return ""
+        q0 = history.joint_pos[-1]
+        v0 = (q0 - history.joint_pos[-2]) * history.fps
+        stop = self.gate.fallback.stop_positions(q0, v0, history.fps)
+        outside = np.flatnonzero(~((stop >= np.asarray(spec.q_min)) & (stop <= np.asarray(spec.q_max))))
+        if not len(outside):
+            return ""
+        j = int(outside[0])
+        return (f"kinematic: no stop inside the position limits from the segment's last state "
+                f"({spec.joint_names[j]} at {v0[j]:.3g} rad/s would stop at {stop[j]:.4g} rad)")
+
+    def _check_budget(self, result: StageResult, budget: Optional[float]) -> None:
+        if budget is not None and not result.latency_ms <= budget:
+            raise _Rejection(replace(result, status="timeout",
+                                     reason=f"{result.stage} took {result.latency_ms:.2f} ms, over its {budget:.2f} ms budget"))
 
     # -- fallback --------------------------------------------------------------------------------
     def _fallback(self, state: StreamState):
-        """The fallback segment, its StageResult, and whether the Gate holds instead."""
-        t0 = time.perf_counter()
-        try:
-            plan = self.gate.fallback.plan(state.history)
-        except Exception as exc:
-            return self._hold(state), StageResult("fallback", "error", latency_ms=_ms(t0), reason=f"fallback could not be produced ({_describe(exc)}); holding the last safe frame"), True
-        screened = self._screen(plan, state.history, "fallback")
-        if not screened.passed:
-            return self._hold(state), replace(screened, reason=f"fallback failed Stage 3 ({screened.reason}); holding the last safe frame"), True
-        return plan, replace(screened, latency_ms=_ms(t0)), False
+        """What runs instead: ``(segment, StageResult, kind)``, kind "plan", "stop", "hold" or "emergency".
 
-    def _hold(self, state: StreamState) -> Segment:
-        last = state.history
-        return Segment.hold(last.joint_pos[-1], last.root_pos[-1], last.root_quat_wxyz[-1],
-                            int(self.generator.future_frames), float(last.fps))
+        Candidates in order, each screened by Stage 3 against the executed history:
+        the fallback plan (brake at ``limit_fraction`` of the acceleration limits, then
+        the nominal pose), the same braking at the full limits, a braking stop held in
+        place, an instant hold. The first that passes runs. When none does, the
+        full-limit stop runs with ``emergency=True`` (nothing safer exists).
+        """
+        t0 = time.perf_counter()
+        fb = self.gate.fallback
+        history = state.history
+        frames = int(self.generator.future_frames)
+        tried = []
+        first_unsafe: Optional[Segment] = None
+
+        def stop_and_hold() -> Segment:
+            q0 = history.joint_pos[-1]
+            v0 = (q0 - history.joint_pos[-2]) * history.fps if history.num_frames >= 2 else np.zeros_like(q0)
+            brake = fb.braking(q0, v0, history.fps, fraction=1.0)
+            rest = brake[-1] if brake.shape[0] else q0
+            joints = np.concatenate([brake, np.repeat(rest[None], frames, 0)])
+            n = joints.shape[0]
+            return Segment(joints, np.repeat(history.root_pos[-1:], n, 0), np.repeat(history.root_quat_wxyz[-1:], n, 0),
+                           history.fps, {"fallback": "stop"})
+
+        candidates = (
+            ("plan", lambda: fb.plan(history)),
+            ("plan", lambda: fb.plan(history, brake_fraction=1.0)),
+            ("stop", stop_and_hold),
+            ("hold", lambda: Segment.hold(history.joint_pos[-1], history.root_pos[-1], history.root_quat_wxyz[-1],
+                                          frames, history.fps)),
+        )
+        for kind, make in candidates:
+            try:
+                segment = make()
+            except Exception as exc:
+                tried.append(f"{kind}: {_describe(exc)}")
+                continue
+            screened = kinematic_result(self.gate.kinematic, segment, history, "fallback")
+            if screened.passed:
+                note = "" if not tried else (
+                    f"fallback plan failed Stage 3 ({'; '.join(tried)}); "
+                    + ("holding the last safe frame" if kind == "hold" else
+                       "braking to rest and holding" if kind == "stop" else "braking at the full limits"))
+                return segment, replace(screened, latency_ms=_ms(t0), reason=note), kind
+            tried.append(f"{kind}: {screened.reason}")
+            if first_unsafe is None and kind == "stop":
+                first_unsafe = segment
+        if first_unsafe is None:  # even the stop could not be built (e.g. no finite history): hold
+            first_unsafe = Segment.hold(history.joint_pos[-1], history.root_pos[-1], history.root_quat_wxyz[-1],
+                                        frames, history.fps)
+        return first_unsafe, StageResult("fallback", "error", latency_ms=_ms(t0), reason=(
+            "no fallback passes Stage 3 from the executed state; emergency stop required ("
+            + "; ".join(tried) + ")")), "emergency"
 
     # -- a session -------------------------------------------------------------------------------
     def run(self, prompts, seconds: Optional[float] = None, *, steps: Optional[int] = None,
@@ -449,7 +704,7 @@ class GuardedGenerator:
             prompts: the command schedule: a list of ``(start_s, prompt)`` pairs
                 (each prompt holds until the next start), a list of prompts (one
                 per step, the last one repeated), or ``f(step, time_s) -> prompt``.
-            seconds: stop once this much motion has been executed.
+            seconds: stop once this much motion has been executed (finite, >= 0).
             steps: stop after this many steps (one of ``seconds``/``steps`` is needed).
             callback: called with each decision as it is made.
 
@@ -458,6 +713,10 @@ class GuardedGenerator:
         """
         if seconds is None and steps is None:
             raise ConfigError("run() needs seconds= or steps=")
+        if seconds is not None and (isinstance(seconds, bool) or not np.isfinite(seconds) or seconds < 0):
+            raise ConfigError(f"run() seconds must be a finite number >= 0; got {seconds!r}")
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
+            raise ConfigError(f"run() steps must be an int >= 0; got {steps!r}")
         schedule = _schedule(prompts)
         decisions = []
         while (steps is None or len(decisions) < steps) and (seconds is None or self.state.time_s < seconds):
@@ -488,7 +747,7 @@ def _schedule(prompts) -> Callable[[int, float], str]:
     return at
 
 
-def _segment_problem(segment, generator, spec) -> str:
+def _segment_problem(segment, generator, spec, history: Segment) -> str:
     """Why a generated segment breaks the protocol ("" when it does not)."""
     if not isinstance(segment, Segment):
         return f"generator returned {type(segment).__name__}, not a flowguard Segment"
@@ -496,12 +755,8 @@ def _segment_problem(segment, generator, spec) -> str:
         return f"generated segment has {segment.num_joints} joints; the robot has {len(spec.joint_names)}"
     if segment.num_frames != int(generator.future_frames):
         return f"generated segment has {segment.num_frames} frames; the generator promised {generator.future_frames}"
-    if abs(float(segment.fps) - float(generator.fps)) > 1e-6:
-        return f"generated segment at {segment.fps} fps; the generator runs at {generator.fps} fps"
+    if not same_fps(segment.fps, history.fps):
+        return f"generated segment at {segment.fps!r} fps; the stream runs at {history.fps!r} fps"
     if not segment.is_finite():
         return "generated segment holds NaN or inf"
     return ""
-
-
-def _ms(t0: float) -> float:
-    return (time.perf_counter() - t0) * 1e3

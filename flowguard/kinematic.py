@@ -8,9 +8,12 @@ Differences are backward: ``v[t] = (q[t] - q[t-1]) / dt`` and
 before the segment, so the first frames are checked across the boundary; without
 ``prev`` frame 0 has no velocity and frames 0-1 no acceleration.
 
-Bad input policy: a segment with the wrong joint count, NaN/inf, an empty segment,
-``dt <= 0`` or a root quaternion whose norm is off by more than 1e-3 gives
-``ok=False`` with a reason (generator output is data, the screen must fail closed
+Bad input policy: a segment with the wrong joint count, NaN/inf, data that is not
+real numbers (bool, complex, datetime, strings, object), an empty segment, a ``dt``
+that is not a positive finite real (or so small that ``1/dt`` overflows) or a root
+quaternion whose norm is off by more than 1e-3 gives ``ok=False`` with a reason; a
+velocity or acceleration that overflows to inf or NaN counts as a violation (every
+comparison is written so that NaN fails it) (generator output is data, the screen must fail closed
 and keep streaming). Passing something that is not a 2-D array (a single frame, a
 batch) is a programming error and raises :class:`InputValidationError`; so do
 invalid constructor arguments (:class:`ConfigError`).
@@ -29,7 +32,9 @@ from typing import Sequence
 
 import numpy as np
 
+from flowguard import defaults
 from flowguard.errors import ConfigError, InputValidationError, require
+from flowguard.protocols import REAL_KINDS
 from flowguard.robot import RobotSpec, convex_collision_model
 
 LIMIT_CHECKS = ("position", "velocity", "acceleration")
@@ -50,7 +55,9 @@ class ScreenReport:
         joint_limit_violation_rate: JV, share of frames with a position/velocity/
             acceleration violation.
         self_collision_rate: SC, share of frames in collision (nan if not checked).
-        latency_s: wall time of the check, s.
+        latency_ms: wall time of the check, ms (``latency_s`` gives seconds).
+        num_violating_frames: (property) frames with any violation, the score the
+            Gate records for Stage 3 (threshold 0).
         violations: (property) pandas DataFrame with columns frame, joint, kind,
             value, limit, excess; built on first access. For collisions ``joint``
             names the pair ``"a|b"``, ``value`` is the distance (m, for spheres) and
@@ -63,8 +70,18 @@ class ScreenReport:
     kind_flags: dict
     joint_limit_violation_rate: float
     self_collision_rate: float
-    latency_s: float
+    latency_ms: float
     _raw: tuple = field(default=(), repr=False, compare=False)
+
+    @property
+    def latency_s(self) -> float:
+        """Wall time of the check, s (``latency_ms / 1000``)."""
+        return self.latency_ms / 1e3
+
+    @property
+    def num_violating_frames(self) -> int:
+        """Frames with any violation (all frames of an invalid segment)."""
+        return int(np.count_nonzero(self.frame_flags))
 
     @cached_property
     def violations(self):
@@ -84,7 +101,28 @@ class ScreenReport:
 def _failed(reason: str, t0: float, n: int = 0) -> ScreenReport:
     flags = np.ones(n, bool)
     return ScreenReport(False, reason, flags, {}, 1.0 if n else float("nan"), float("nan"),
-                        time.perf_counter() - t0)
+                        _ms(t0))
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+def _real_dt(dt) -> str:
+    """Why ``dt`` is not a usable frame period ("" when it is)."""
+    if isinstance(dt, (bool, np.bool_)) or not isinstance(dt, (int, float, np.floating, np.integer)):
+        return f"dt must be a real number > 0 s, got {dt!r}"
+    with np.errstate(over="ignore", divide="ignore"):
+        rate = 1.0 / float(dt) if float(dt) != 0 else float("inf")
+    if not (np.isfinite(dt) and dt > 0 and np.isfinite(rate)):
+        return f"dt must be a finite number > 0 s whose inverse is finite, got {dt!r}"
+    return ""
+
+
+def _not_real(x) -> str:
+    """Why ``x`` is not an array of real numbers ("" when it is)."""
+    kind = np.asarray(x).dtype.kind
+    return "" if kind in REAL_KINDS else f"dtype {np.asarray(x).dtype} is not real numbers"
 
 
 class KinematicScreen:
@@ -99,7 +137,7 @@ class KinematicScreen:
             file's margin (0.03 m for the G1) for spheres and 0.0 for convex.
     """
 
-    def __init__(self, spec: RobotSpec, checks: Sequence[str] = ALL_CHECKS, collision: str = "spheres",
+    def __init__(self, spec: RobotSpec, checks: Sequence[str] = ALL_CHECKS, collision: str = defaults.COLLISION,
                  margin: float | None = None):
         checks = tuple(checks)
         unknown = set(checks) - set(ALL_CHECKS)
@@ -179,7 +217,10 @@ class KinematicScreen:
             InputValidationError: ``joint_pos`` or ``prev`` is not 2-D.
         """
         t0 = time.perf_counter()
-        q = np.asarray(joint_pos, dtype=np.float64)
+        raw_q = np.asarray(joint_pos)
+        if raw_q.ndim == 2 and _not_real(raw_q):
+            return _failed(f"joint_pos: {_not_real(raw_q)}", t0, raw_q.shape[0])
+        q = np.asarray(raw_q, dtype=np.float64) if raw_q.ndim == 2 else raw_q
         if q.ndim != 2:
             raise InputValidationError(
                 f"joint_pos must be 2-D (T, {self._n}) rad, got shape {q.shape}; use check_batch for (N, T, n)")
@@ -190,11 +231,15 @@ class KinematicScreen:
             return _failed("empty segment (T = 0)", t0, 0)
         if not np.isfinite(q).all():
             return _failed("joint_pos holds NaN or inf", t0, T)
-        if not (isinstance(dt, (int, float, np.floating, np.integer)) and np.isfinite(dt) and dt > 0):
-            return _failed(f"dt must be a finite number > 0 s, got {dt!r}", t0, T)
+        bad_dt = _real_dt(dt)
+        if bad_dt:
+            return _failed(bad_dt, t0, T)
         k = 0
         if prev is not None:
-            p = np.asarray(prev, dtype=np.float64)
+            p = np.asarray(prev)
+            if p.ndim == 2 and _not_real(p):
+                return _failed(f"prev: {_not_real(p)}", t0, T)
+            p = np.asarray(p, dtype=np.float64) if p.ndim == 2 else p
             if p.ndim != 2:
                 raise InputValidationError(f"prev must be 2-D (k, {self._n}) rad, got shape {p.shape}")
             if p.shape[1] != self._n:
@@ -226,7 +271,7 @@ class KinematicScreen:
         if isinstance(segments, np.ndarray) and segments.ndim == 3:
             seqs = list(segments)
         elif isinstance(segments, (list, tuple)):
-            seqs = [np.asarray(s, dtype=np.float64) for s in segments]
+            seqs = [np.asarray(s) for s in segments]
         else:
             raise InputValidationError(f"segments must be (N, T, {self._n}) or a list of (T, {self._n}) arrays")
         if not seqs:
@@ -234,6 +279,11 @@ class KinematicScreen:
         for i, s in enumerate(seqs):
             if s.ndim != 2:
                 raise InputValidationError(f"segments[{i}] must be 2-D, got {s.shape}")
+            if _not_real(s):
+                raise InputValidationError(f"segments[{i}]: {_not_real(s)}")
+        seqs = [np.asarray(s, dtype=np.float64) for s in seqs]
+        if _real_dt(dt):
+            raise InputValidationError(_real_dt(dt))
         lens = np.array([len(s) for s in seqs])
         reasons = [""] * len(seqs)
         good = np.ones(len(seqs), bool)
@@ -274,12 +324,15 @@ class KinematicScreen:
             ok=per_ok, reasons=tuple(reasons), lengths=lens, kind_flags=flags_all,
             joint_limit_violation_rate=float(lim.sum() / n),
             self_collision_rate=float(col.sum() / n) if col is not None else float("nan"),
-            latency_s=time.perf_counter() - t0,
+            latency_ms=_ms(t0),
         )
 
     # ------------------------------------------------------------------ internals
     @staticmethod
     def _check_root(root_pos, root_quat, T) -> str:
+        for name, x in (("root_pos", root_pos), ("root_quat_wxyz", root_quat)):
+            if x is not None and _not_real(x):
+                return f"{name}: {_not_real(x)}"
         if root_pos is not None:
             rp = np.asarray(root_pos, dtype=np.float64)
             if rp.shape not in ((3,), (T, 3)) or not np.isfinite(rp).all():
@@ -288,8 +341,9 @@ class KinematicScreen:
             rq = np.asarray(root_quat, dtype=np.float64)
             if rq.shape not in ((4,), (T, 4)) or not np.isfinite(rq).all():
                 return f"root_quat_wxyz must be finite (4,) or ({T}, 4), got shape {rq.shape}"
-            norm = np.sqrt((rq * rq).sum(-1))
-            if np.any(np.abs(norm - 1.0) > 1e-3):
+            with np.errstate(over="ignore", invalid="ignore"):
+                norm = np.sqrt((rq * rq).sum(-1))
+            if not np.all(np.abs(norm - 1.0) <= 1e-3):
                 return f"root_quat_wxyz is not unit (norm {float(np.max(np.abs(norm - 1))) + 1:.4f}); expected w, x, y, z"
         return ""
 
@@ -298,8 +352,9 @@ class KinematicScreen:
         raw = []
         kind_flags = {}
         lim_flags = np.zeros(T, bool)
+        # Every test is "not inside", so NaN (an overflow of a tiny dt) is a violation.
         if self._pos:
-            bad = (q < self._lo) | (q > self._hi)
+            bad = ~((q >= self._lo) & (q <= self._hi))
             f = bad.any(1)
             kind_flags["position"] = f
             if f.any():
@@ -308,11 +363,12 @@ class KinematicScreen:
                 raw.append(("position", t, self._names[j], q[t, j],
                             list(zip(self._lo[j], self._hi[j]))))
         if (self._vel or self._acc) and q_all.shape[0] > 1:
-            v = np.diff(q_all, axis=0) / dt  # v[i] belongs to frame i + 1 of q_all
+            with np.errstate(over="ignore", invalid="ignore"):
+                v = np.diff(q_all, axis=0) / dt  # v[i] belongs to frame i + 1 of q_all
             if self._vel:
                 vs = v[-T:]  # the last T velocities are the segment's (fewer when no prev)
                 s0 = T - vs.shape[0]
-                bad = np.abs(vs) > self._vmax
+                bad = ~(np.abs(vs) <= self._vmax)
                 f = np.zeros(T, bool)
                 f[s0:] = bad.any(1)
                 kind_flags["velocity"] = f
@@ -321,9 +377,10 @@ class KinematicScreen:
                     t, j = np.nonzero(bad)
                     raw.append(("velocity", t + s0, self._names[j], vs[t, j], self._vmax[j]))
             if self._acc and q_all.shape[0] > 2:
-                a = np.diff(v, axis=0) / dt
+                with np.errstate(over="ignore", invalid="ignore"):
+                    a = np.diff(v, axis=0) / dt
                 as_ = a[-T:]
-                bad = np.abs(as_) > self._amax
+                bad = ~(np.abs(as_) <= self._amax)
                 f = np.zeros(T, bool)
                 f[T - as_.shape[0]:] = bad.any(1)
                 kind_flags["acceleration"] = f
@@ -352,25 +409,27 @@ class KinematicScreen:
             f"{r[0]}: {len(r[1])} violation(s), first at frame {int(r[1].min())} ({r[2][int(r[1].argmin())]})"
             for r in raw)
         return ScreenReport(ok, reason, frame_flags, kind_flags, float(lim_flags.mean()), sc,
-                            time.perf_counter() - t0, tuple(raw))
+                            _ms(t0), tuple(raw))
 
     def _limit_flags(self, Q, dt, starts) -> dict:
         """Per-frame flags over concatenated sequences; differences never cross ``starts``."""
         out = {}
         if self._pos:
-            out["position"] = ((Q < self._lo) | (Q > self._hi)).any(1)
+            out["position"] = (~((Q >= self._lo) & (Q <= self._hi))).any(1)
         first = np.zeros(len(Q), bool)
         first[starts] = True
         second = np.zeros(len(Q), bool)
         second[(starts + 1)[starts + 1 < len(Q)]] = True
         v = np.zeros_like(Q)
-        v[1:] = np.diff(Q, axis=0) / dt
+        with np.errstate(over="ignore", invalid="ignore"):
+            v[1:] = np.diff(Q, axis=0) / dt
         if self._vel:
-            out["velocity"] = (np.abs(v) > self._vmax).any(1) & ~first
+            out["velocity"] = (~(np.abs(v) <= self._vmax)).any(1) & ~first
         if self._acc:
             a = np.zeros_like(Q)
-            a[1:] = np.diff(v, axis=0) / dt
-            out["acceleration"] = (np.abs(a) > self._amax).any(1) & ~first & ~second
+            with np.errstate(over="ignore", invalid="ignore"):
+                a[1:] = np.diff(v, axis=0) / dt
+            out["acceleration"] = (~(np.abs(a) <= self._amax)).any(1) & ~first & ~second
         return out
 
     def _collision_flags(self, q) -> tuple[np.ndarray, tuple]:
@@ -440,7 +499,7 @@ class BatchReport:
         kind_flags: kind -> ``(sum T_i,)`` bool over the concatenated frames.
         joint_limit_violation_rate: JV pooled over all frames (invalid sequences count as violating).
         self_collision_rate: SC pooled over all frames (nan if not checked).
-        latency_s: wall time, s.
+        latency_ms: wall time, ms (``latency_s`` gives seconds).
     """
 
     ok: np.ndarray
@@ -449,4 +508,9 @@ class BatchReport:
     kind_flags: dict
     joint_limit_violation_rate: float
     self_collision_rate: float
-    latency_s: float
+    latency_ms: float
+
+    @property
+    def latency_s(self) -> float:
+        """Wall time, s (``latency_ms / 1000``)."""
+        return self.latency_ms / 1e3

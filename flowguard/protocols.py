@@ -11,21 +11,74 @@ Stage 2 is reached through a :class:`ProbeHook`: during ODE integration the
 generator calls ``probe(velocity_fn, z, u, cond, v=v)`` once per solver step
 (``v`` is the velocity it has just computed at ``(z, u)``, so Stage 2 needs only
 the probe evaluations). The hook decides at which ODE time it measures.
+
+The three stages the :class:`~flowguard.Gate` composes have one protocol each
+(:class:`SemanticStage`, :class:`InstabilityStage`, :class:`KinematicStage`), and
+every stage's verdict within a step is one type, :class:`StageResult` (latencies
+in ms everywhere).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from . import defaults
 from .errors import InputValidationError
+
+REAL_KINDS = "fiu"
+"""numpy dtype kinds that hold real numbers (float, int, uint). Anything else (bool, complex,
+datetime, strings, bytes, object, void) is refused: a cast would invent or drop information."""
+
+
+def as_real_array(x: Any, name: str, *, copy: bool = False) -> np.ndarray:
+    """``x`` as a float64 array, refusing anything that is not real numbers.
+
+    Args:
+        x: an array or nested sequence of real numbers.
+        name: the argument's name, for the message.
+        copy: always copy (otherwise only when the dtype changes).
+
+    Raises:
+        InputValidationError: bool, complex, datetime, string, object or void data.
+    """
+    arr = np.asarray(x) if not isinstance(x, np.ndarray) else x
+    if arr.dtype.kind not in REAL_KINDS:
+        raise InputValidationError(f"{name} must hold real numbers (float or int); got dtype {arr.dtype}")
+    with np.errstate(over="ignore"):  # float128 beyond float64 becomes inf, which the finite checks catch
+        return np.array(arr, dtype=np.float64, copy=True) if copy else np.asarray(arr, dtype=np.float64)
+
+
+def as_fps(fps: Any, name: str = "fps") -> float:
+    """A frame rate as a positive finite float (bool, complex, strings refused)."""
+    if isinstance(fps, (bool, np.bool_)) or not isinstance(fps, (int, float, np.integer, np.floating)):
+        raise InputValidationError(f"{name} must be a positive real number; got {fps!r}")
+    value = float(fps)
+    if not (math.isfinite(value) and value > 0):
+        raise InputValidationError(f"{name} must be a positive finite number; got {fps!r}")
+    return value
+
+
+def same_fps(a: float, b: float) -> bool:
+    """True when two frame rates are one stream rate (relative :data:`~flowguard.defaults.FPS_RTOL`).
+
+    The Gate, :meth:`Segment.concat` and the fallback all use this one test, so a segment
+    the Gate lets through can always be joined to the history.
+    """
+    return abs(float(a) - float(b)) <= defaults.FPS_RTOL * max(abs(float(a)), abs(float(b)))
 
 
 @dataclass(frozen=True)
 class Segment:
     """A stretch of whole-body reference motion, SI units.
+
+    The arrays are private read-only float64 copies of what was passed (so later
+    writes to the caller's buffers cannot change a screened segment); anything
+    that is not real numbers (bool, complex, datetime, strings, object) raises
+    :class:`~flowguard.errors.InputValidationError`.
 
     Attributes:
         joint_pos: (T, n_joints) joint angles, rad, in ``joint_names`` order.
@@ -42,9 +95,11 @@ class Segment:
     meta: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self):
-        jp = np.asarray(self.joint_pos, dtype=np.float64)
-        rp = np.asarray(self.root_pos, dtype=np.float64)
-        rq = np.asarray(self.root_quat_wxyz, dtype=np.float64)
+        # Always a private copy: a generator may hand out views of a buffer it writes later
+        # (ring buffers, tensor.numpy()); what Stage 3 screened must be what is executed.
+        jp = as_real_array(self.joint_pos, "Segment.joint_pos", copy=True)
+        rp = as_real_array(self.root_pos, "Segment.root_pos", copy=True)
+        rq = as_real_array(self.root_quat_wxyz, "Segment.root_quat_wxyz", copy=True)
         if jp.ndim != 2:
             raise InputValidationError(
                 f"Segment.joint_pos must be (T, n_joints); got shape {jp.shape}"
@@ -58,11 +113,11 @@ class Segment:
             raise InputValidationError(
                 f"Segment.root_quat_wxyz must be ({T}, 4) to match joint_pos; got {rq.shape}"
             )
-        if not (np.isfinite(self.fps) and self.fps > 0):
-            raise InputValidationError(f"Segment.fps must be a positive number; got {self.fps!r}")
+        object.__setattr__(self, "fps", as_fps(self.fps, "Segment.fps"))
         for name, arr in (("joint_pos", jp), ("root_pos", rp), ("root_quat_wxyz", rq)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        object.__setattr__(self, "meta", dict(self.meta) if isinstance(self.meta, dict) else {})
 
     @property
     def num_frames(self) -> int:
@@ -81,19 +136,21 @@ class Segment:
         )
 
     def tail(self, k: int) -> "Segment":
-        """The last ``k`` frames (all of them when the segment is shorter)."""
+        """The last ``k`` frames (all of them when the segment is shorter, none for ``k <= 0``)."""
+        if k <= 0:
+            return Segment(self.joint_pos[:0], self.root_pos[:0], self.root_quat_wxyz[:0], self.fps, dict(self.meta))
         return Segment(
             self.joint_pos[-k:], self.root_pos[-k:], self.root_quat_wxyz[-k:], self.fps, dict(self.meta)
         )
 
     @staticmethod
     def concat(parts: Sequence["Segment"]) -> "Segment":
-        """Frames of ``parts`` one after the other (same fps required)."""
+        """Frames of ``parts`` one after the other (one stream rate, see :func:`same_fps`)."""
         if not parts:
             raise InputValidationError("Segment.concat needs at least one segment")
         fps = parts[0].fps
-        if any(abs(p.fps - fps) > 1e-9 for p in parts):
-            raise InputValidationError("Segment.concat: all segments must share one fps")
+        if not all(same_fps(p.fps, fps) for p in parts):
+            raise InputValidationError(f"Segment.concat: all segments must share one fps; got {[p.fps for p in parts]}")
         return Segment(
             np.concatenate([p.joint_pos for p in parts]),
             np.concatenate([p.root_pos for p in parts]),
@@ -162,3 +219,146 @@ class MotionGenerator(Protocol):
 def has_velocity_field(generator: Any) -> bool:
     """True when ``generator`` exposes a callable ``velocity(z, u, cond)``."""
     return callable(getattr(generator, "velocity", None))
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """One stage's verdict within a step: the one result type the Gate composes.
+
+    Attributes:
+        stage: "semantic", "generator", "instability", "kinematic", "fallback"
+            (or "gate" for an unexpected error of the Gate itself).
+        status: "pass", "reject", "error", "timeout", "disabled" or "skipped".
+        score: the stage's score, None where it has none: Mahalanobis d^2 for
+            semantic, R for instability, and for kinematic/fallback the number of
+            frames with a violation (0 when it passed; ``threshold`` is 0).
+        threshold: the threshold the score was compared with, or None.
+        latency_ms: wall time spent in the stage, ms.
+        reason: why it did not pass ("" when it passed).
+    """
+
+    stage: str
+    status: str
+    score: Optional[float] = None
+    threshold: Optional[float] = None
+    latency_ms: float = 0.0
+    reason: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return self.status == "pass"
+
+    def to_record(self) -> dict:
+        return {
+            "status": self.status,
+            "score": _json_float(self.score),
+            "threshold": _json_float(self.threshold),
+            "latency_ms": round(self.latency_ms, 4),
+            "reason": self.reason,
+        }
+
+
+def _json_float(x):
+    if x is None:
+        return None
+    x = float(x)
+    if math.isnan(x):
+        return "nan"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return x
+
+
+# ----------------------------------------------------------------------------- stage roles
+
+
+@runtime_checkable
+class SemanticVerdict(Protocol):
+    """What :meth:`SemanticStage.decide` returns (e.g. :class:`~flowguard.SemanticDecision`).
+
+    Attributes:
+        accepted: (N,) bool; score: (N,) d^2 (higher = riskier); threshold: float;
+        reasons: (N,) strings ("" when accepted).
+    """
+
+    accepted: Any
+    score: Any
+    threshold: float
+
+
+@runtime_checkable
+class SemanticStage(Protocol):
+    """Stage 1: decides whether a prompt's embedding is in distribution.
+
+    :class:`~flowguard.MahalanobisScorer` implements it.
+    """
+
+    def decide(self, X: np.ndarray) -> SemanticVerdict:
+        """Verdicts for (N, D) float32 embeddings."""
+        ...
+
+
+@runtime_checkable
+class InstabilityReadingLike(Protocol):
+    """What :meth:`InstabilityStage.end_step` returns (e.g. :class:`~flowguard.instability.InstabilityReading`).
+
+    Attributes: R (float, inf when non-finite), probed, nonfinite, triggered (bool),
+    error (str or None), latency_ms (float, ms).
+    """
+
+    R: float
+    probed: bool
+    nonfinite: bool
+    triggered: bool
+    error: Optional[str]
+    latency_ms: float
+
+
+@runtime_checkable
+class InstabilityStage(Protocol):
+    """Stage 2: a per-session monitor that hands the generator one probe hook per step.
+
+    :class:`~flowguard.InstabilityMonitor` implements it. ``fresh()`` gives a monitor with
+    the same settings and no state (one per streaming session); ``begin_step()`` returns the
+    step's :class:`ProbeHook`; ``end_step(probe)`` closes it and returns its reading.
+    """
+
+    tau_stab: float
+
+    def fresh(self) -> "InstabilityStage": ...
+
+    def begin_step(self) -> ProbeHook: ...
+
+    def end_step(self, probe: Optional[ProbeHook] = None) -> InstabilityReadingLike: ...
+
+    def reset(self) -> None: ...
+
+
+@runtime_checkable
+class KinematicReport(Protocol):
+    """What :meth:`KinematicStage.check` returns (e.g. :class:`~flowguard.ScreenReport`).
+
+    Attributes: ok (bool), reason (str), frame_flags ((T,) bool), latency_ms (float, ms).
+    """
+
+    ok: bool
+    reason: str
+    frame_flags: np.ndarray
+    latency_ms: float
+
+
+@runtime_checkable
+class KinematicStage(Protocol):
+    """Stage 3: the hard screen of a segment against the robot's limits.
+
+    :class:`~flowguard.KinematicScreen` implements it; ``spec`` is its
+    :class:`~flowguard.RobotSpec` and ``checks`` the enabled checks.
+    """
+
+    spec: Any
+    checks: Sequence[str]
+
+    def check(self, joint_pos: np.ndarray, dt: float, prev: Optional[np.ndarray] = None,
+              root_pos: Optional[np.ndarray] = None, root_quat_wxyz: Optional[np.ndarray] = None) -> KinematicReport:
+        """Screen ``(T, n)`` joint angles (rad) at frame period ``dt`` (s) after ``prev`` ``(k, n)``."""
+        ...

@@ -341,7 +341,7 @@ def test_warm_up_generates_once_and_leaves_no_trace(spec, parts):
     gen = ToyFlowGenerator(spec, embedding_dim=DIM)
     gate = make_gate(spec, parts)
     guarded = gate.wrap(gen)
-    assert gen.calls == 1 and len(gate.instability.history) == 0
+    assert gen.calls == 1 and len(guarded.monitor.history) == 0 and guarded.monitor is not gate.instability
     assert guarded.state.step == 0 and guarded.state.time_s == 0.0
     gen2 = ToyFlowGenerator(spec, embedding_dim=DIM)
     make_gate(spec, parts).wrap(gen2, warm_up=False)
@@ -355,7 +355,7 @@ def test_an_unexpected_error_inside_the_gate_fails_closed(spec, parts):
     def broken_begin_step():
         raise RuntimeError("monitor bug")
 
-    gate.instability.begin_step = broken_begin_step
+    guarded.monitor.begin_step = broken_begin_step  # the session's own monitor
     before = guarded.state.history
     d = guarded.step("walk forward")
     assert_fallback(d, "gate", "monitor bug")

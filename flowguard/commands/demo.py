@@ -27,12 +27,10 @@ DEFAULT_SECONDS = 14.0
 REFERENCE_CONFIG = PROJECT_ROOT / "examples" / "gate.toml"
 """The Gate around the reference model (its tau_stab is fitted to that model)."""
 
-# Used when the examples/ checkout is absent: the toy model runs behind the paper's settings.
+# Used when the examples/ checkout is absent: the toy model runs behind the paper's settings
+# (every value not given here is a default of flowguard.defaults).
 DEFAULT_CONFIG = {
-    "semantic": {"calibration": "calibration/stage1_minilm.npz", "encoder": "minilm"},
-    "instability": {"num_probes": 16, "method": "auto", "tau_stab": 5.0, "probe_time": 0.0},
-    "kinematic": {"robot": "g1", "collision": "spheres"},
-    "fallback": {"prompt": "stand", "interpolation_frames": 25},
+    "semantic": {"calibration": "calibration/stage1_minilm.npz"},
     "generator": {"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": "reflow"}},
 }
 
@@ -42,7 +40,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="flowguard-demo", help="output directory (decisions.jsonl, timeline.png)")
     p.add_argument("--config", default=None,
                    help="Gate TOML config (default: examples/gate.toml, else embedded defaults)")
-    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s")
+    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s (finite, > 0)")
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
     p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the generator factory is imported from")
     p.add_argument("--seed", type=int, default=None, help="base seed (default: the config's [generator] seed)")
@@ -51,13 +49,13 @@ def add_parser(sub) -> None:
 
 def default_gate(config=None):
     """The Gate of ``config``, else of ``examples/gate.toml``, else of the embedded defaults."""
-    from ..config import build_gate
+    from ..gate import Gate
 
     if config:
-        return build_gate(config)
+        return Gate.from_config(config)
     if REFERENCE_CONFIG.exists():
-        return build_gate(REFERENCE_CONFIG)
-    return build_gate(DEFAULT_CONFIG, base_dir=PROJECT_ROOT)
+        return Gate.from_config(REFERENCE_CONFIG)
+    return Gate.from_config(DEFAULT_CONFIG, base_dir=PROJECT_ROOT)
 
 
 def _generator(gate, args):
@@ -84,16 +82,28 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
+    import math
+
     from ..decision_log import DecisionLog, read_log, summarize
+    from ..errors import ConfigError
     from ..plots import decision_timeline
 
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 24 * 3600):
+        raise ConfigError(f"--seconds must be a finite number in (0, 86400]; got {args.seconds}")
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"--seed must be >= 0; got {args.seed}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a directory; pass a folder for decisions.jsonl and timeline.png")
     gate = default_gate(args.config)
     generator, name = _generator(gate, args)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "decisions.jsonl"
     print(f"flowguard demo: generator {name}, {args.seconds:.0f} s session, log -> {log_path}")
-    print("step   time  prompt                         decision stage       scores                      latency")
+    print(f"after a non-semantic rejection: {gate.after_rejection}"
+          + (f" (retry after {gate.retry_after_steps} steps)" if gate.after_rejection == "retry" else
+             " a new command; '-> ...' shows the command that ran instead of the prompt"))
+    print("step   time  prompt                         ran instead       decision stage       scores                      latency")
     with DecisionLog(log_path) as log:
         seed = args.seed if args.seed is not None else int((gate.generator_spec or {}).get("seed") or 0)
         guarded = gate.wrap(generator, seed=seed, log=log)
