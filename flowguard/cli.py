@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import zipfile
 
 from .errors import FlowguardError
 
@@ -38,8 +39,9 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     except UnicodeDecodeError as exc:
         _error(args.command, f"an input file is not UTF-8 text ({exc.reason} at byte {exc.start}); pass a text file")
-    except (FlowguardError, OSError, MemoryError) as exc:
-        # Bad input, missing/unreadable/existing files, a file too large to read: one line, exit 2.
+    except (FlowguardError, OSError, ValueError, EOFError, MemoryError, zipfile.BadZipFile) as exc:
+        # Bad input (ValueError by Python's convention: e.g. numpy refusing a file), missing,
+        # unreadable or existing files, truncated archives, a file too large to read: one line, exit 2.
         text = str(exc).strip().splitlines()
         _error(args.command, text[0] if text else type(exc).__name__)
     return 2

@@ -143,3 +143,103 @@ class ToyFlowGenerator:
         root_pos = np.repeat(np.asarray(history.root_pos[-1])[None], n, 0)
         root_quat = np.repeat(np.asarray(history.root_quat_wxyz[-1])[None], n, 0)
         return Segment(joint_pos, root_pos, root_quat, self.fps)
+
+
+class URDFLimitOracle:
+    """An independent judge of executed frames: limits read from the URDF by Pinocchio.
+
+    It shares no table with :class:`~flowguard.KinematicScreen`: position and
+    velocity limits are the URDF's ``<limit lower upper velocity>`` as Pinocchio
+    parses them, at full precision. Acceleration limits have no URDF field; they
+    are derived here as ``effort * diag(M^-1)`` with Pinocchio's ``computeMinverse``
+    (ABA-based, another algorithm than the CRBA inverse the robot tables use) at
+    ``nominal_q`` with ``armature`` added, and compared with a relative tolerance
+    ``accel_rtol`` (the two derivations agree to ~1e-12).
+
+    Differences are backward, ``v[t] = (q[t] - q[t-1]) / dt``, as the Gate's contract
+    states; every test is "not inside", so NaN and inf are violations.
+
+    Args:
+        urdf: path of the URDF.
+        joint_names: (n,) the joints in the order of the frames to judge.
+        nominal_q: (n,) pose of the acceleration derivation, rad; None skips acceleration.
+        armature: (n,) reflected rotor inertia, kg m^2 (zeros by default).
+        accel_rtol: relative tolerance on the derived acceleration limits.
+    """
+
+    def __init__(self, urdf, joint_names, nominal_q=None, armature=None, accel_rtol: float = 1e-9):
+        from .errors import require
+
+        pin = require("pinocchio", "robot")
+        model = pin.buildModelFromUrdf(str(urdf), pin.JointModelFreeFlyer())
+        iq, iv = [], []
+        for name in joint_names:
+            if not model.existJointName(name):
+                raise KeyError(f"{name!r} is not a joint of {urdf}")
+            joint = model.joints[model.getJointId(name)]
+            iq.append(joint.idx_q)
+            iv.append(joint.idx_v)
+        self.joint_names = list(joint_names)
+        self.q_min = np.array(model.lowerPositionLimit)[iq]
+        self.q_max = np.array(model.upperPositionLimit)[iq]
+        self.v_max = np.array(model.velocityLimit)[iv]
+        self.effort = np.array(model.effortLimit)[iv]
+        self.a_max = None
+        if nominal_q is not None:
+            q = pin.neutral(model)
+            q[np.array(iq)] = np.asarray(nominal_q, dtype=np.float64)
+            arm = np.zeros(model.nv)
+            if armature is not None:
+                arm[np.array(iv)] = np.asarray(armature, dtype=np.float64)
+            model.armature = arm
+            data = model.createData()
+            Minv = pin.computeMinverse(model, data, q)
+            Minv = np.triu(Minv) + np.triu(Minv, 1).T
+            self.a_max = self.effort * np.diag(Minv)[np.array(iv)] * (1.0 + accel_rtol)
+
+    @classmethod
+    def g1(cls) -> "URDFLimitOracle":
+        """The Unitree G1 29-DoF of example-robot-data, joints in the shipped order.
+
+        Joint order, nominal pose and armature come from the shipped limits file (they are
+        inputs of the acceleration derivation, not limits).
+        """
+        from .robot import RobotSpec, default_g1_urdf
+
+        spec = RobotSpec.g1()
+        arm = [float(j.get("armature", 0.0)) for j in _g1_joint_rows()]
+        return cls(default_g1_urdf(), spec.joint_names, nominal_q=spec.nominal_q, armature=arm)
+
+    def frame_violations(self, q, dt: float, prev=None) -> np.ndarray:
+        """(T,) bool: frames of ``q`` (T, n) that break a limit, after ``prev`` (k, n) frames."""
+        q = np.asarray(q, dtype=np.float64)
+        T = q.shape[0]
+        k = 0 if prev is None else min(2, len(prev))
+        allq = q if not k else np.concatenate([np.asarray(prev, dtype=np.float64)[-k:], q])
+        bad = ~((q >= self.q_min) & (q <= self.q_max)).all(1)
+        with np.errstate(all="ignore"):
+            v = np.diff(allq, axis=0) / dt
+            a = np.diff(v, axis=0) / dt
+        vb = ~(np.abs(v) <= self.v_max).all(1)
+        bad[T - vb.shape[0]:] |= vb[-T:] if vb.shape[0] else False
+        if self.a_max is not None and a.shape[0]:
+            ab = ~(np.abs(a) <= self.a_max).all(1)
+            bad[T - min(T, ab.shape[0]):] |= ab[-T:]
+        return bad
+
+    def unsafe_frames(self, q, dt: float, prev=None) -> int:
+        """How many frames of ``q`` break a limit (see :meth:`frame_violations`)."""
+        return int(self.frame_violations(q, dt, prev).sum())
+
+
+def _g1_joint_rows() -> list:
+    """The ``[[joint]]`` rows of the shipped G1 limits file, read as plain TOML."""
+    from pathlib import Path
+
+    from .robot import default_g1_limits_dir
+
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    return tomllib.loads((Path(default_g1_limits_dir()) / "g1_29dof.toml").read_text(encoding="utf-8"))["joint"]

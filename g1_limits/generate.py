@@ -77,7 +77,9 @@ def touching_pairs(spec: RobotSpec, qs) -> set[tuple[str, str]]:
 
 
 def fmt(x: float) -> str:
-    return repr(float(np.round(x, 6)))
+    # Full precision (the shortest repr that round-trips): a limit rounded to 6 decimals moved the
+    # wrist limits by 4.4e-7 rad against the URDF, and the screen must be the URDF's.
+    return repr(float(x))
 
 
 def main(argv=None) -> int:
@@ -119,7 +121,7 @@ def main(argv=None) -> int:
             "[[joint]]", f'name = "{n}"',
             f"lower = {fmt(spec.q_min[i])}", f"upper = {fmt(spec.q_max[i])}",
             f"velocity = {fmt(spec.v_max[i])}", f"effort = {fmt(spec.effort_max[i])}",
-            f"acceleration = {float(np.round(spec.a_max[i], 1))!r}",
+            f"acceleration = {fmt(spec.a_max[i])}",
             f"nominal = {fmt(spec.nominal_q[i])}",
             f'motor = "{motor}"', f"armature = {fmt(a)}", "",
         ]
