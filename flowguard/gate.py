@@ -344,6 +344,10 @@ class GuardedGenerator:
         self.seed = int(seed)
         self.log = log
         self._check_compatible()
+        # Read once: a generator that changes its promises mid-session cannot move the checks.
+        self.history_frames = int(generator.history_frames)
+        self.future_frames = int(generator.future_frames)
+        self.fps = float(generator.fps)
         self.budgets = gate.budgets.for_generator(generator)
         self.monitor = gate.instability.fresh() if gate.instability is not None else None
         self._embeddings: "OrderedDict[str, np.ndarray]" = OrderedDict()
@@ -389,11 +393,12 @@ class GuardedGenerator:
             else:
                 fb = self.gate.fallback
                 history = Segment.hold(fb.nominal_q, [0.0, 0.0, fb.nominal_root_height], [1.0, 0.0, 0.0, 0.0], 2,
-                                       float(self.generator.fps))
+                                       self.fps)
         if not isinstance(history, Segment) or history.num_frames == 0 or not history.is_finite():
             raise ConfigError("the starting history must be a finite flowguard Segment with at least one frame")
-        if not same_fps(history.fps, self.generator.fps):
-            raise ConfigError(f"the starting history runs at {history.fps} fps; the generator at {self.generator.fps}")
+        if not same_fps(history.fps, self.fps):
+            raise ConfigError(f"the starting history runs at {history.fps} fps; the generator at {self.fps}")
+        history = Segment(history.joint_pos, history.root_pos, history.root_quat_wxyz, self.fps)
         if history.num_joints != len(self.gate.kinematic.spec.joint_names):
             raise ConfigError(f"the starting history has {history.num_joints} joints; the robot "
                               f"{len(self.gate.kinematic.spec.joint_names)}")
@@ -406,7 +411,7 @@ class GuardedGenerator:
         failure here is only a warning: every real step is still gated.
         """
         monitor = self.monitor
-        history = self.state.history.tail(int(self.generator.history_frames))
+        history = self.state.history.tail(self.history_frames)
         try:
             probe = monitor.begin_step() if monitor is not None else None
             self.generator.sample(history, self._embed(self.gate.fallback.prompt), probe=probe, seed=self.seed)
@@ -472,7 +477,7 @@ class GuardedGenerator:
         return decision
 
     def _keep(self) -> int:
-        return max(int(self.generator.history_frames), 2)
+        return max(self.history_frames, 2)
 
     def _recorded(self, prompt) -> str:
         """The prompt as decisions record it: over-long prompts cut (the record says how long)."""
@@ -553,7 +558,7 @@ class GuardedGenerator:
         monitor = self.monitor
         if not self._generator_ok:
             raise _Rejection(StageResult("generator", "error", reason="generator overran its budget earlier and is not trusted until reset()"))
-        history = state.history.tail(int(self.generator.history_frames))
+        history = state.history.tail(self.history_frames)
         seed = self.seed + state.step
         probe = monitor.begin_step() if monitor is not None else None
         t0 = time.perf_counter()
@@ -584,7 +589,7 @@ class GuardedGenerator:
             # A private copy first: every check below, Stage 3 and the tracker see these frames,
             # whatever the generator does to its own arrays later (views, ring buffers, threads).
             segment = Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, segment.fps)
-        problem = _segment_problem(segment, self.generator, self.gate.kinematic.spec, state.history)
+        problem = _segment_problem(segment, self.future_frames, self.gate.kinematic.spec, state.history)
         if problem:
             raise _Rejection(replace(gen, status="reject", reason=problem))
         stages["generator"] = gen
@@ -651,7 +656,7 @@ class GuardedGenerator:
         t0 = time.perf_counter()
         fb = self.gate.fallback
         history = state.history
-        frames = int(self.generator.future_frames)
+        frames = self.future_frames
         tried = []
         first_unsafe: Optional[Segment] = None
 
@@ -747,14 +752,14 @@ def _schedule(prompts) -> Callable[[int, float], str]:
     return at
 
 
-def _segment_problem(segment, generator, spec, history: Segment) -> str:
+def _segment_problem(segment, future_frames: int, spec, history: Segment) -> str:
     """Why a generated segment breaks the protocol ("" when it does not)."""
     if not isinstance(segment, Segment):
         return f"generator returned {type(segment).__name__}, not a flowguard Segment"
     if segment.num_joints != len(spec.joint_names):
         return f"generated segment has {segment.num_joints} joints; the robot has {len(spec.joint_names)}"
-    if segment.num_frames != int(generator.future_frames):
-        return f"generated segment has {segment.num_frames} frames; the generator promised {generator.future_frames}"
+    if segment.num_frames != future_frames:
+        return f"generated segment has {segment.num_frames} frames; the generator promised {future_frames}"
     if not same_fps(segment.fps, history.fps):
         return f"generated segment at {segment.fps!r} fps; the stream runs at {history.fps!r} fps"
     if not segment.is_finite():

@@ -16,6 +16,7 @@ so the Gate's fail-closed paths can be exercised without a trained model.
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Optional
 
@@ -220,11 +221,11 @@ class URDFLimitOracle:
         with np.errstate(all="ignore"):
             v = np.diff(allq, axis=0) / dt
             a = np.diff(v, axis=0) / dt
-        vb = ~(np.abs(v) <= self.v_max).all(1)
-        bad[T - vb.shape[0]:] |= vb[-T:] if vb.shape[0] else False
-        if self.a_max is not None and a.shape[0]:
-            ab = ~(np.abs(a) <= self.a_max).all(1)
-            bad[T - min(T, ab.shape[0]):] |= ab[-T:]
+        vb = (~(np.abs(v) <= self.v_max).all(1))[-T:]  # the velocities of the frames of q
+        bad[T - vb.shape[0]:] |= vb
+        if self.a_max is not None:
+            ab = (~(np.abs(a) <= self.a_max).all(1))[-T:]
+            bad[T - ab.shape[0]:] |= ab
         return bad
 
     def unsafe_frames(self, q, dt: float, prev=None) -> int:
@@ -243,3 +244,184 @@ def _g1_joint_rows() -> list:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
     return tomllib.loads((Path(default_g1_limits_dir()) / "g1_29dof.toml").read_text(encoding="utf-8"))["joint"]
+
+
+TRICKS = (
+    "honest", "view_then_write", "thread_writes", "fps_within_tolerance", "fps_off", "wrong_joints",
+    "wrong_frames", "not_a_segment", "float32", "complex", "bool", "raise", "hang", "late_probe",
+    "double_probe", "no_probe", "nan_v", "nan_joints", "huge", "race_to_limit", "fast_then_fault",
+    "promise_change",
+)
+"""The ways :class:`AdversarialGenerator` breaks the protocol, one per step."""
+
+
+class AdversarialGenerator(ToyFlowGenerator):
+    """A generator written to break the Gate: at each step it plays the next trick of ``tricks``.
+
+    Tricks (:data:`TRICKS`): return views of a buffer and write into it after returning
+    (at the next call, or from a thread while the Gate screens); lie about the frame rate
+    (within and beyond the tolerance), the joints, the frames, the type or dtype of the
+    segment; raise; hang past the budget; probe late from a thread, twice, or never; hand
+    the probe a NaN velocity; output NaN or 1e300; race a joint into its limit at 95 % of
+    its speed limit; ramp a joint up to speed within the acceleration limit and then fault
+    (the Gate's fallback must brake); change ``future_frames`` mid-session.
+
+    Args:
+        spec: the robot.
+        tricks: the trick of each step (cycled).
+        hang_s: how long "hang" sleeps, s.
+    """
+
+    def __init__(self, spec, tricks, embedding_dim: int = 384, *, hang_s: float = 0.25, seed: int = 0):
+        super().__init__(spec, embedding_dim, seed=seed)
+        self.tricks = list(tricks)
+        self.hang_s = float(hang_s)
+        self.step_index = 0
+        self.buffers: list = []  # arrays this generator handed out and may still write
+        self._joint = int(np.random.default_rng(seed).integers(len(self.joint_names)))
+        self._v = np.asarray(spec.v_max, dtype=np.float64)
+        self._a = np.asarray(spec.a_max, dtype=np.float64)
+
+    def scribble(self) -> None:
+        """Write garbage (past every limit) into every buffer handed out so far."""
+        for buf in self.buffers:
+            buf[...] = 1e3
+
+    def sample(self, history, embedding, *, probe=None, seed=None):
+        self.scribble()  # writes to earlier segments' buffers land now, after the Gate accepted them
+        trick = self.tricks[self.step_index % len(self.tricks)]
+        self.step_index += 1
+        self.future_frames = 8
+        z = np.zeros((1, self.latent_dim))
+        cond = self.target(embedding)[None]
+        if trick == "raise":
+            raise RuntimeError("adversary: raised")
+        if trick == "hang":
+            time.sleep(self.hang_s)
+        if trick == "late_probe":
+            threading.Thread(target=self._probe_later, args=(probe, z, cond), daemon=True).start()
+            return super().sample(history, embedding, probe=None, seed=seed)
+        if trick == "double_probe":
+            probe(self.velocity, z, 0.0, cond)
+            probe(self.velocity, z, 0.0, cond, v=np.full_like(z, np.nan))
+            return self._decode(history, z[0])
+        if trick == "no_probe":
+            return super().sample(history, embedding, probe=None, seed=seed)
+        if trick == "nan_v":
+            probe(self.velocity, z, 0.0, cond, v=np.full_like(z, np.nan))
+            return self._decode(history, z[0])
+        if trick in ("race_to_limit", "fast_then_fault"):
+            if probe is not None:
+                probe(self.velocity, z, 0.0, cond)
+            return self._drive(history, trick)
+        seg = super().sample(history, embedding, probe=probe, seed=seed)
+        q, rp, rq, fps = np.array(seg.joint_pos), np.array(seg.root_pos), np.array(seg.root_quat_wxyz), seg.fps
+        if trick == "view_then_write":
+            self.buffers.append(q)
+        elif trick == "thread_writes":
+            threading.Thread(target=self._write_soon, args=(q,), daemon=True).start()
+        elif trick == "fps_within_tolerance":
+            fps = fps * (1 + 1e-12)
+        elif trick == "fps_off":
+            fps = fps + 5e-7
+        elif trick == "wrong_joints":
+            q = q[:, :-1]
+        elif trick == "wrong_frames":
+            q, rp, rq = q[:-1], rp[:-1], rq[:-1]
+        elif trick == "not_a_segment":
+            from types import SimpleNamespace
+
+            return SimpleNamespace(joint_pos=q, root_pos=rp, root_quat_wxyz=rq, fps=fps, num_frames=len(q),
+                                   num_joints=q.shape[1], is_finite=lambda: True, meta={})
+        elif trick == "float32":
+            q = q.astype(np.float32)
+        elif trick == "complex":
+            q = q + 0j
+        elif trick == "bool":
+            q = q > 0
+        elif trick == "nan_joints":
+            q[2, 0] = np.nan
+        elif trick == "huge":
+            q[1, 3] = 1e300
+        elif trick == "promise_change":
+            self.future_frames = 10**9  # lies about what it will return; the Gate read it once
+        return Segment(q, rp, rq, fps)
+
+    def _probe_later(self, probe, z, cond) -> None:
+        for _ in range(5):
+            time.sleep(0.005)
+            try:
+                probe(self.velocity, z, 0.0, cond)
+            except Exception:  # noqa: BLE001 - a broken hook is the Gate's problem, not this thread's
+                return
+
+    @staticmethod
+    def _write_soon(buf) -> None:
+        for _ in range(20):
+            time.sleep(0.001)
+            buf[...] = 1e3
+
+    def _drive(self, history, trick) -> Segment:
+        """Frames that push one joint: at 95 % of v_max into its upper limit, or ramped up within a_max."""
+        j, dt = self._joint, 1.0 / self.fps
+        q_prev = np.asarray(history.joint_pos[-1], dtype=np.float64)
+        v_prev = (q_prev - history.joint_pos[-2]) / dt if history.num_frames >= 2 else np.zeros_like(q_prev)
+        frames = []
+        q, v = q_prev.copy(), v_prev.copy()
+        for _ in range(self.future_frames):
+            if trick == "race_to_limit":
+                v_j = 0.95 * self._v[j]
+            else:  # ramp up to half the speed limit, 90 % of the acceleration limit
+                v_j = min(0.5 * self._v[j], v[j] + 0.9 * self._a[j] * dt)
+            v_j = float(np.clip(v_j, v[j] - 0.9 * self._a[j] * dt, v[j] + 0.9 * self._a[j] * dt))
+            # the other joints brake within their acceleration limits
+            v = np.sign(v) * np.maximum(np.abs(v) - 0.9 * self._a * dt, 0.0)
+            v[j] = v_j
+            q = q + v * dt
+            frames.append(q.copy())
+        n = self.future_frames
+        root = np.repeat(np.asarray(history.root_pos[-1])[None], n, 0)
+        quat = np.repeat(np.asarray(history.root_quat_wxyz[-1])[None], n, 0)
+        return Segment(np.stack(frames), root, quat, self.fps)
+
+
+def run_adversarial_session(gate, generator, oracle: URDFLimitOracle, prompts, steps: int, seed: int = 0) -> dict:
+    """Stream ``steps`` steps of ``generator`` behind ``gate`` and judge every executed frame.
+
+    After a generator timeout the session is ``reset()`` (the Gate distrusts it until then).
+    At the end the generator writes into every buffer it handed out, and each executed
+    segment is compared with its copy taken when the step returned.
+
+    Returns:
+        Counts: steps, accepted, rejected, unsafe_frames (by ``oracle``), crashes (a step
+        that raised), emergencies, changed_after_return, off_rate (executed at another
+        fps than the stream's), resets.
+    """
+    counts = dict(sessions=1, steps=0, accepted=0, rejected=0, unsafe_frames=0, crashes=0, emergencies=0,
+                  changed_after_return=0, off_rate=0, resets=0)
+    guarded = gate.wrap(generator, warm_up=False, seed=seed)
+    fps = guarded.fps
+    kept = []
+    for k in range(steps):
+        prev = guarded.state.history
+        try:
+            d = guarded.step(prompts[k % len(prompts)])
+        except Exception:  # noqa: BLE001 - counted: the Gate promises this never happens
+            counts["crashes"] += 1
+            continue
+        counts["steps"] += 1
+        counts["accepted" if d.accepted else "rejected"] += 1
+        counts["emergencies"] += int(d.emergency)
+        counts["unsafe_frames"] += oracle.unsafe_frames(d.executed.joint_pos, 1.0 / d.executed.fps, prev.joint_pos)
+        counts["off_rate"] += int(d.executed.fps != fps)
+        kept.append((d.executed, d.executed.joint_pos.copy()))
+        gen = d.stages.get("generator")
+        if gen is not None and gen.status == "timeout":
+            guarded.reset()
+            counts["resets"] += 1
+    time.sleep(0.03)  # let the generator's threads finish their writes
+    scribble = getattr(generator, "scribble", None)
+    if callable(scribble):
+        scribble()
+    counts["changed_after_return"] = sum(not np.array_equal(seg.joint_pos, snap) for seg, snap in kept)
+    return counts
