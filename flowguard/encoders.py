@@ -83,20 +83,15 @@ def normalize_prompts(prompts, max_chars: int = MAX_PROMPT_CHARS) -> list[str]:
 
 
 def read_prompt_file(path) -> list[str]:
-    """Prompts from a text file, one per line; blank lines and ``#`` comments skipped.
+    """Prompts of a plain-text or TSV/CSV file (see :mod:`flowguard.prompt_files`).
 
     Raises:
-        FileNotFoundError: no such file.
+        PromptFileError: no such file, not UTF-8 text, or a malformed table.
         PromptError: the file holds no prompt.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"prompt file not found: {path}")
-    lines = [ln.strip() for ln in path.read_text(encoding="utf-8").splitlines()]
-    prompts = [ln for ln in lines if ln and not ln.startswith("#")]
-    if not prompts:
-        raise PromptError(f"{path}: no prompts (one per line expected)")
-    return prompts
+    from .prompt_files import read_prompt_file as _read
+
+    return _read(path)
 
 
 def _as_embeddings(x, dim: int, who: str) -> np.ndarray:

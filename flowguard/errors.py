@@ -32,12 +32,40 @@ class EncoderMismatchError(CalibrationFileError):
     """A calibration file was made with another text encoder or dimension."""
 
 
+class CalibrationFileNotFoundError(CalibrationFileError, FileNotFoundError):
+    """No calibration file at the given path."""
+
+
+class CalibrationFileTruncatedError(CalibrationFileError):
+    """A calibration file starts like an ``.npz`` but is cut short or damaged."""
+
+
+class CalibrationFormatError(CalibrationFileError):
+    """A file is not an ``.npz`` calibration file (another format, missing keys, bad arrays)."""
+
+
+class CalibrationFileTooLargeError(CalibrationFileError):
+    """A calibration file declares more data (an ``.npy`` header, an array) than allowed."""
+
+
+class CalibrationSchemaError(CalibrationFileError):
+    """A calibration file has another schema version than this flowguard reads."""
+
+
+class CalibrationHashMismatchError(CalibrationFileError):
+    """A calibration file's sha256 differs from the one the configuration pins."""
+
+
 class EncoderError(FlowguardError, RuntimeError):
     """A text encoder cannot be loaded or failed to encode."""
 
 
 class PromptError(InputValidationError):
     """A prompt is empty (after normalisation) or not a string."""
+
+
+class PromptFileError(InputValidationError):
+    """A prompt file is missing, not UTF-8 text, or a malformed TSV/CSV table."""
 
 
 class StageError(FlowguardError, RuntimeError):

@@ -5,39 +5,43 @@ in-distribution (ID) training prompts, ``d^2 = (x - mean_)^T Sigma^-1 (x - mean_
 (SafeFlow eq. 3). **Higher means riskier**: ``decision_function > 0`` and
 ``accepted == False`` mean the same thing everywhere in flowguard.
 
-The threshold ``threshold_`` is set by :meth:`MahalanobisScorer.calibrate`. By
-default it is a cross-fitted quantile: each fold of the training prompts is
-scored by a model fitted without it, so tau reflects how *new* ID phrasings
-score. The paper's in-sample percentile (tau from the very prompts the
-covariance was fitted on) is available as ``method="in-sample"`` but is biased
-low: with N ~ D, in-sample d^2 is far smaller than that of new prompts, and only
-a few percent of new ID phrasings pass at its tau_95.
+Two scores:
+
+* pooled (default, the paper's): one mean, one shrunk covariance;
+* class-conditional (``class_conditional=True``, Lee et al. 2018): one mean per
+  action, one shared shrunk covariance of the within-action residuals, and the
+  score is the smallest d^2 over the actions.
+
+The threshold ``threshold_`` is set by :meth:`MahalanobisScorer.calibrate` so
+that a share ``accept`` of *new phrasings of the training actions* pass. By
+default it is a leave-one-out estimate: each training prompt is scored by a
+model fitted without it. When the prompts carry actions, this is action-aware:
+a left-out prompt is scored against a model that still holds the other
+phrasings of its action (which is what a new phrasing of a known action meets);
+prompts that are the only phrasing of their action are left out of the
+threshold (their left-out score is that of a *new action*), and each action
+weighs the same. The paper's in-sample percentile is available as
+``method="in-sample"`` but is biased low (with N ~ D, in-sample d^2 is far
+smaller than that of new prompts).
+
+Calibration files are read and written by :mod:`flowguard.calibration_file`;
+:func:`file_sha256` gives the content hash a Gate configuration can pin.
 """
 
 from __future__ import annotations
 
 import copy
-import hashlib
-import json
 import math
-import os
-import zipfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from .errors import (
-    CalibrationFileError,
-    ChecksumMismatchError,
-    EncoderMismatchError,
-    InputValidationError,
-    NotFittedError,
-)
+from .calibration_file import SCHEMA_VERSION, file_sha256  # noqa: F401 - re-exported
+from .errors import InputValidationError, NotFittedError
 
-SCHEMA_VERSION = 1
-_ARRAY_KEYS = ("mean", "covariance", "whitening", "calibration_scores")
-_METHODS = ("crossfit", "holdout", "in-sample")
+METHODS = ("loo", "crossfit", "holdout", "in-sample")
+THRESHOLD_RULES = ("accept", "f1", "manual")
+LOO_MAX_PROMPTS = 1000  # above this, method="loo" costs N covariance fits; use crossfit
 
 
 @dataclass(frozen=True)
@@ -83,28 +87,35 @@ def _check_matrix(X, name: str, dim: int | None = None, finite: bool = True) -> 
     return X
 
 
-def _shrunk_covariance(X: np.ndarray, shrinkage) -> tuple[np.ndarray, float]:
-    """Covariance estimate and the shrinkage coefficient actually used."""
+def _action_codes(actions, n: int) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Integer action code per row and the action names; ``None`` rows get a code of their own."""
+    if len(actions) != n:
+        raise InputValidationError(f"actions: expected {n} labels (one per row of X), received {len(actions)}")
+    names: dict[str, int] = {}
+    codes = np.empty(n, dtype=np.int64)
+    for i, a in enumerate(actions):
+        if a is not None and not isinstance(a, str):
+            raise InputValidationError(f"actions[{i}]: expected a str or None, received {type(a).__name__}")
+        key = a if a is not None else f"\x00unlabelled-{i}"  # each unlabelled prompt: its own action
+        codes[i] = names.setdefault(key, len(names))
+    return codes, tuple(names)
+
+
+def _shrunk_covariance(R: np.ndarray, shrinkage, centered: bool) -> tuple[np.ndarray, float]:
+    """Covariance of rows R and the shrinkage coefficient actually used.
+
+    ``centered=True`` treats R as residuals already centred (class-conditional).
+    """
     from sklearn.covariance import OAS, LedoitWolf, empirical_covariance, shrunk_covariance
 
     if shrinkage == "ledoit-wolf":
-        est = LedoitWolf(store_precision=False).fit(X)
+        est = LedoitWolf(store_precision=False, assume_centered=centered).fit(R)
         return est.covariance_, float(est.shrinkage_)
     if shrinkage == "oas":
-        est = OAS(store_precision=False).fit(X)
+        est = OAS(store_precision=False, assume_centered=centered).fit(R)
         return est.covariance_, float(est.shrinkage_)
-    emp = empirical_covariance(X)
+    emp = empirical_covariance(R, assume_centered=centered)
     return shrunk_covariance(emp, shrinkage=float(shrinkage)), float(shrinkage)
-
-
-def _conformal_quantile(scores: np.ndarray, accept: float) -> float:
-    """The ceil((n+1)·accept)-th smallest score (the largest when that is n+1).
-
-    For exchangeable held-out scores this gives P(new ID score <= tau) >= accept.
-    """
-    s = np.sort(scores)
-    k = min(len(s), math.ceil((len(s) + 1) * accept))
-    return float(s[max(k, 1) - 1])
 
 
 def _whitening_factor(cov: np.ndarray) -> np.ndarray | None:
@@ -124,6 +135,71 @@ def _whitening_factor(cov: np.ndarray) -> np.ndarray | None:
     return np.ascontiguousarray(solve_triangular(L, np.eye(cov.shape[0]), lower=True).T)
 
 
+@dataclass(frozen=True)
+class _Fit:
+    """The arrays one fit produces (a full fit or one left-out fold)."""
+
+    means: np.ndarray      # (K, D): one row (pooled) or one per action
+    covariance: np.ndarray  # (D, D)
+    whitening: np.ndarray   # (D, D)
+    shrinkage: float
+
+
+def _fit_arrays(X: np.ndarray, codes: np.ndarray | None, shrinkage) -> _Fit:
+    """Means and shrunk covariance; ``codes`` given: per-action means, within-action covariance."""
+    if codes is None:
+        means = X.mean(axis=0, keepdims=True)
+        cov, used = _shrunk_covariance(X, shrinkage, centered=False)
+    else:
+        uniq, inv = np.unique(codes, return_inverse=True)
+        means = np.zeros((len(uniq), X.shape[1]))
+        np.add.at(means, inv, X)
+        means /= np.bincount(inv)[:, None]
+        cov, used = _shrunk_covariance(X - means[inv], shrinkage, centered=True)
+    whitening = _whitening_factor(cov)
+    if whitening is None:
+        raise InputValidationError(
+            f"X: covariance is singular (N={X.shape[0]}, D={X.shape[1]}, shrinkage={used:g}); "
+            "use shrinkage='ledoit-wolf' or a float > 0")
+    return _Fit(means, cov, whitening, used)
+
+
+def _min_d2(X: np.ndarray, means: np.ndarray, whitening: np.ndarray) -> np.ndarray:
+    """Smallest squared Mahalanobis distance of each row of X to the rows of ``means``."""
+    Z = X @ whitening
+    M = means @ whitening
+    best = np.full(X.shape[0], np.inf)
+    for m in M:  # K is small (tens of actions); a loop keeps each d^2 exact
+        d = Z - m
+        np.minimum(best, np.einsum("ij,ij->i", d, d), out=best)
+    return best
+
+
+def weighted_conformal_quantile(scores: np.ndarray, accept: float, weights: np.ndarray | None = None) -> float:
+    """The split-conformal threshold, with optional weights per score.
+
+    Unweighted: the ceil((n+1)·accept)-th smallest score (the largest when that
+    exceeds n), so for exchangeable held-out scores ``P(new ID score <= tau) >=
+    accept``. Weighted: the smallest score whose cumulative weight reaches
+    ``accept·(n+1)/n`` with n the effective sample size ``1/sum(w^2)`` (weights
+    normalised to sum 1); with equal weights both rules give the same value.
+
+    Args:
+        scores: (M,) finite scores.
+        accept: target share in (0, 1).
+        weights: (M,) positive weights, or None for equal weights.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    order = np.argsort(s, kind="stable")
+    w = np.full(len(s), 1.0 / len(s)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w[order] / w.sum()
+    n_eff = 1.0 / float(np.sum(w ** 2))
+    level = accept * (n_eff + 1.0) / n_eff
+    cum = np.cumsum(w)
+    k = int(np.searchsorted(cum, level - 1e-9, side="left"))
+    return float(s[order][min(k, len(s) - 1)])
+
+
 def _in_sample_percentile(scores: np.ndarray, accept: float) -> float:
     """The paper's rule: the plain ``100·accept`` percentile (linear interpolation)."""
     return float(np.percentile(scores, 100.0 * accept))
@@ -138,16 +214,24 @@ class MahalanobisScorer:
             invertible when N < D; ``0.0`` with N <= D is refused.
         encoder_name: name of the encoder that made the embeddings, written to
             and checked by :meth:`save` / :meth:`load`.
+        class_conditional: score by the smallest d^2 to one mean per action,
+            with a covariance shared by all actions (Lee et al. 2018); ``fit``
+            then needs ``actions``.
 
-    Fitted attributes: ``mean_`` (D,), ``covariance_`` (D, D), ``whitening_``
-    (D, D) with ``whitening_ @ whitening_.T == inv(covariance_)``, ``shrinkage_``,
+    Fitted attributes: ``mean_`` (D,) mean of all prompts, ``means_`` (K, D) the
+    centres scored against (``mean_[None]`` when pooled), ``classes_`` (K action
+    names, empty when pooled), ``covariance_`` (D, D), ``whitening_`` (D, D) with
+    ``whitening_ @ whitening_.T == inv(covariance_)``, ``shrinkage_``,
     ``n_features_in_``, ``n_prompts_``; after :meth:`calibrate`: ``threshold_``,
-    ``accept_``, ``calibration_method_``, ``calibration_scores_``.
+    ``accept_``, ``calibration_method_``, ``calibration_scores_`` (M,),
+    ``calibration_weights_`` (M,), ``threshold_rule_``.
     """
 
-    def __init__(self, shrinkage="ledoit-wolf", encoder_name: str | None = None):
+    def __init__(self, shrinkage="ledoit-wolf", encoder_name: str | None = None,
+                 class_conditional: bool = False):
         self.shrinkage = shrinkage
         self.encoder_name = encoder_name
+        self.class_conditional = class_conditional
 
     # ------------------------------------------------------------------ fit
     def _check_shrinkage(self):
@@ -159,11 +243,15 @@ class MahalanobisScorer:
         raise InputValidationError(
             f"shrinkage: expected 'ledoit-wolf', 'oas' or a float in [0, 1], received {s!r}")
 
-    def fit(self, X) -> "MahalanobisScorer":
-        """Fit mean and shrunk covariance on ID embeddings.
+    def fit(self, X, actions=None) -> "MahalanobisScorer":
+        """Fit mean(s) and shrunk covariance on ID embeddings.
 
         Args:
             X: (N, D) ID prompt embeddings, N >= 2, all finite.
+            actions: optional N action labels (str, or None for "no action").
+                They make :meth:`calibrate` action-aware; with
+                ``class_conditional=True`` they are required and each action
+                gets its own mean.
 
         Returns:
             self. Any previous threshold is cleared.
@@ -172,23 +260,22 @@ class MahalanobisScorer:
         X = _check_matrix(X, "X")
         if X.shape[0] < 2:
             raise InputValidationError(f"X: expected at least 2 rows to fit a covariance, received shape {X.shape}")
-        cov, used = _shrunk_covariance(X, self.shrinkage)
-        # Factor once at fit: Sigma = L L^T, whitening_ = L^-T, so scoring is one
-        # matmul and never inverts. Cholesky is ~10x cheaper than eigh, which
-        # matters for the 50 fold fits of repeated cross-fitting.
-        whitening = _whitening_factor(cov)
-        if whitening is None:
-            raise InputValidationError(
-                f"X: covariance is singular (N={X.shape[0]}, D={X.shape[1]}, shrinkage={used:g}); "
-                "use shrinkage='ledoit-wolf' or a float > 0")
+        codes, names = (None, ()) if actions is None else _action_codes(list(actions), X.shape[0])
+        if self.class_conditional and codes is None:
+            raise InputValidationError("actions: class_conditional=True needs one action label per prompt")
+        fitted = _fit_arrays(X, codes if self.class_conditional else None, self.shrinkage)
         self.mean_ = X.mean(axis=0)
-        self.covariance_ = cov
-        self.whitening_ = whitening
-        self.shrinkage_ = used
+        self.means_ = fitted.means
+        self.classes_ = tuple(n if not n.startswith("\x00") else "" for n in names) if self.class_conditional else ()
+        self.covariance_ = fitted.covariance
+        self.whitening_ = fitted.whitening
+        self.shrinkage_ = fitted.shrinkage
         self.n_features_in_ = X.shape[1]
         self.n_prompts_ = X.shape[0]
-        self._X_fit = X  # kept in memory only, for cross-fitted calibration
-        for attr in ("threshold_", "accept_", "calibration_method_", "calibration_scores_"):
+        # Kept in memory only, for left-out calibration.
+        self._X_fit, self._codes_fit = X, codes
+        for attr in ("threshold_", "accept_", "calibration_method_", "calibration_scores_",
+                     "calibration_weights_", "threshold_rule_"):
             self.__dict__.pop(attr, None)
         return self
 
@@ -205,15 +292,11 @@ class MahalanobisScorer:
             X: (N, D) embeddings, finite.
 
         Returns:
-            (N,) float64 d^2 values.
+            (N,) float64 d^2 values (class-conditional: the smallest over actions).
         """
         self._require("mean_", "fitted")
         X = _check_matrix(X, "X", self.n_features_in_)
-        return self._d2(X)
-
-    def _d2(self, X: np.ndarray) -> np.ndarray:
-        Z = (X - self.mean_) @ self.whitening_
-        return np.einsum("ij,ij->i", Z, Z)
+        return _min_d2(X, self.means_, self.whitening_)
 
     def decision_function(self, X) -> np.ndarray:
         """``score(X) - threshold_``: positive means rejected (higher = riskier)."""
@@ -222,78 +305,139 @@ class MahalanobisScorer:
 
     # ------------------------------------------------------------ calibrate
     def calibrate(self, X_cal=None, accept: float = 0.95, method: str | None = None,
-                  n_splits: int = 5, seed: int = 0, n_repeats: int = 10) -> "MahalanobisScorer":
-        """Set ``threshold_`` so that a share ``accept`` of ID prompts pass.
+                  n_splits: int = 5, seed: int = 0, n_repeats: int = 10,
+                  balance_actions: bool = True) -> "MahalanobisScorer":
+        """Set ``threshold_`` so that a share ``accept`` of new ID phrasings pass.
 
         Args:
-            X_cal: (M, D) held-out ID embeddings, or None to cross-fit on the
+            X_cal: (M, D) held-out ID embeddings, or None to estimate from the
                 training embeddings.
             accept: target ID acceptance in (0, 1), e.g. 0.95 for tau_95.
-            method: ``"crossfit"`` (default when ``X_cal`` is None): K-fold,
-                each fold scored by a model fitted without it; ``"holdout"``
-                (default when ``X_cal`` is given); ``"in-sample"``: the paper's
-                percentile of the training prompts' own scores. **Biased**: the
-                covariance has seen those prompts, so new ID phrasings score far
-                higher and most of them get rejected; kept for reproduction.
-            n_splits: folds for ``"crossfit"``.
-            seed: fold shuffling seed.
-            n_repeats: ``"crossfit"`` repeats K-fold with seeds ``seed ..
-                seed + n_repeats - 1`` and pools the out-of-fold scores. With
-                ~100 prompts one K-fold split moves tau_95 by +-20% (the top
-                few scores are sparse); pooling 10 repeats steadies it.
+            method: ``"loo"`` (default when ``X_cal`` is None): each training
+                prompt scored by a model fitted without it; action-aware when
+                ``fit`` got actions (see the module docstring).
+                ``"crossfit"``: K-fold, each fold scored by a model fitted
+                without it (on small N a fold's model has seen 20 % fewer
+                prompts, so tau overshoots; kept for comparison and large N).
+                ``"holdout"`` (default when ``X_cal`` is given).
+                ``"in-sample"``: the paper's percentile of the training prompts'
+                own scores. **Biased** low; kept for reproduction.
+            n_splits, seed, n_repeats: K, fold seed and K-fold repeats (seeds
+                ``seed .. seed + n_repeats - 1``, pooled) for ``"crossfit"``.
+            balance_actions: with actions, weight each left-out score by
+                1/(phrasings of its action) so every action counts the same
+                (the promise is then "a new phrasing of any known action").
 
-        The threshold for ``"crossfit"`` and ``"holdout"`` is the
-        ceil((M+1)·accept)-th smallest of the M calibration scores (split
-        conformal), so a new exchangeable ID prompt passes with probability
-        >= accept. Prompts pass when ``score <= threshold_``.
+        The threshold for ``"loo"``, ``"crossfit"`` and ``"holdout"`` is the
+        split-conformal rank of :func:`weighted_conformal_quantile`. Prompts
+        pass when ``score <= threshold_``.
 
         Returns:
             self.
         """
         self._require("mean_", "fitted")
-        if not (isinstance(accept, (int, float)) and 0.0 < float(accept) < 1.0):
-            raise InputValidationError(f"accept: expected a float in (0, 1), received {accept!r}")
-        method = method or ("crossfit" if X_cal is None else "holdout")
-        if method not in _METHODS:
-            raise InputValidationError(f"method: expected one of {_METHODS}, received {method!r}")
+        _check_accept(accept)
+        method = method or ("loo" if X_cal is None else "holdout")
+        if method not in METHODS:
+            raise InputValidationError(f"method: expected one of {METHODS}, received {method!r}")
+        weights = None
         if method == "holdout":
             if X_cal is None:
                 raise InputValidationError("X_cal: method='holdout' needs held-out ID embeddings, received None")
             scores = self.score(X_cal)
-            tau = _conformal_quantile(scores, accept)
+            self._calibration_rows = None  # rows of X_cal, not of the training set
+            tau = weighted_conformal_quantile(scores, accept)
         else:
             if X_cal is not None:
                 raise InputValidationError(f"X_cal: method={method!r} uses the training prompts; pass X_cal=None")
             if not hasattr(self, "_X_fit"):
                 raise NotFittedError("training embeddings are not in memory (loaded from file?); "
                                      "refit, or calibrate with X_cal")
-            if method == "crossfit":
+            self._calibration_rows = np.tile(np.arange(self._X_fit.shape[0]), n_repeats if method == "crossfit" else 1)
+            if method == "loo":
+                scores, weights = self._loo_scores(balance_actions)
+                tau = weighted_conformal_quantile(scores, accept, weights)
+            elif method == "crossfit":
                 if not (isinstance(n_repeats, int) and n_repeats >= 1):
                     raise InputValidationError(f"n_repeats: expected an int >= 1, received {n_repeats!r}")
                 scores = np.concatenate([self._crossfit_scores(n_splits, seed + r)
                                          for r in range(n_repeats)])
-                tau = _conformal_quantile(scores, accept)
+                tau = weighted_conformal_quantile(scores, accept)
             else:
-                scores = self._d2(self._X_fit)
+                scores = _min_d2(self._X_fit, self.means_, self.whitening_)
                 tau = _in_sample_percentile(scores, accept)
+        scores = np.asarray(scores, dtype=np.float64)
+        self.calibration_scores_ = scores
+        self.calibration_weights_ = (np.full(len(scores), 1.0 / len(scores)) if weights is None
+                                     else np.asarray(weights, dtype=np.float64))
+        self.calibration_method_ = method
         self.threshold_ = tau
         self.accept_ = float(accept)
-        self.calibration_method_ = method
-        self.calibration_scores_ = np.asarray(scores, dtype=np.float64)
+        self.threshold_rule_ = "accept"
         return self
 
+    def _loo_scores(self, balance_actions: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Left-out d^2 of the training prompts that have a known action, and their weights."""
+        X, codes = self._X_fit, self._codes_fit
+        n = X.shape[0]
+        if n > LOO_MAX_PROMPTS:
+            raise InputValidationError(
+                f"method='loo' fits N={n} models; above {LOO_MAX_PROMPTS} prompts use method='crossfit'")
+        if n < 3:
+            raise InputValidationError(f"X: method='loo' needs at least 3 prompts, received {n}")
+        rows = np.arange(n)
+        if codes is not None:
+            counts = np.bincount(codes)
+            rows = np.flatnonzero(counts[codes] >= 2)
+            if rows.size == 0:
+                raise InputValidationError(
+                    "actions: every action has a single phrasing, so no left-out prompt resembles "
+                    "a new phrasing of a known action; give >= 2 phrasings per action or drop the actions")
+        cc = codes if self.class_conditional else None
+        out = np.empty(rows.size)
+        keep = np.ones(n, dtype=bool)
+        for j, i in enumerate(rows):
+            keep[i] = False
+            fold = _fit_arrays(X[keep], None if cc is None else cc[keep], self.shrinkage)
+            out[j] = _min_d2(X[i:i + 1], fold.means, fold.whitening)[0]
+            keep[i] = True
+        self._calibration_rows = rows
+        if codes is None:
+            return out, None
+        m = np.bincount(codes)[codes[rows]].astype(np.float64)
+        # A left-out phrasing meets m-1 siblings, a new one meets m. For Gaussian
+        # actions with a known shared covariance, x - mean_m has covariance
+        # (1 + 1/m) Sigma, so E[d^2] scales by (1 + 1/m) / (1 + 1/(m-1)) = 1 - 1/m^2
+        # (0.75 for m=2): without it, actions with 2-3 phrasings set a loose tau.
+        out *= 1.0 - 1.0 / m ** 2
+        return out, (1.0 / m if balance_actions else None)
+
+    def _crossfit_scores(self, n_splits: int, seed: int) -> np.ndarray:
+        """Out-of-fold d^2 of every training row, for one K-fold split."""
+        from sklearn.model_selection import KFold
+
+        X, codes = self._X_fit, self._codes_fit
+        if not (isinstance(n_splits, int) and 2 <= n_splits <= X.shape[0] // 2):
+            raise InputValidationError(
+                f"n_splits: expected an int in [2, N/2] with N={X.shape[0]}, received {n_splits!r}")
+        cc = codes if self.class_conditional else None
+        out = np.empty(X.shape[0])
+        for train, held in KFold(n_splits, shuffle=True, random_state=seed).split(X):
+            fold = _fit_arrays(X[train], None if cc is None else cc[train], self.shrinkage)
+            out[held] = _min_d2(X[held], fold.means, fold.whitening)
+        return out
+
     def threshold_for(self, accept: float) -> float:
-        """Threshold the current calibration scores give for another ID share.
+        """Threshold the stored calibration scores give for another ID share.
 
         Same rule as :meth:`calibrate` used (conformal rank, or the in-sample
         percentile), without refitting; e.g. tau_90 next to a tau_95 calibration.
         """
-        self._require("threshold_", "calibrated")
-        if not (isinstance(accept, (int, float)) and 0.0 < float(accept) < 1.0):
-            raise InputValidationError(f"accept: expected a float in (0, 1), received {accept!r}")
+        self._require("calibration_scores_", "calibrated")
+        _check_accept(accept)
         if self.calibration_method_ == "in-sample":
             return _in_sample_percentile(self.calibration_scores_, accept)
-        return _conformal_quantile(self.calibration_scores_, accept)
+        return weighted_conformal_quantile(self.calibration_scores_, accept, self.calibration_weights_)
 
     def with_accept(self, accept: float) -> "MahalanobisScorer":
         """A copy re-thresholded at another ID share from the stored calibration scores.
@@ -302,22 +446,26 @@ class MahalanobisScorer:
         """
         tau = self.threshold_for(accept)
         other = copy.copy(self)
-        other.threshold_, other.accept_ = tau, float(accept)
+        other.threshold_, other.accept_, other.threshold_rule_ = tau, float(accept), "accept"
         return other
 
-    def _crossfit_scores(self, n_splits: int, seed: int) -> np.ndarray:
-        """Out-of-fold d^2 of every training row, for one K-fold split."""
-        from sklearn.model_selection import KFold
+    def with_threshold(self, threshold: float, rule: str = "manual") -> "MahalanobisScorer":
+        """A copy with ``threshold_`` set directly (e.g. the F1-optimal tau).
 
-        X = self._X_fit
-        if not (isinstance(n_splits, int) and 2 <= n_splits <= X.shape[0] // 2):
-            raise InputValidationError(
-                f"n_splits: expected an int in [2, N/2] with N={X.shape[0]}, received {n_splits!r}")
-        out = np.empty(X.shape[0])
-        for train, held in KFold(n_splits, shuffle=True, random_state=seed).split(X):
-            fold = MahalanobisScorer(self.shrinkage).fit(X[train])
-            out[held] = fold._d2(X[held])
-        return out
+        ``accept_`` becomes the share of the calibration scores (weighted) at or
+        below it, i.e. the estimated share of new ID phrasings that pass.
+        """
+        self._require("calibration_scores_", "calibrated")
+        if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0):
+            raise InputValidationError(f"threshold: expected a finite d^2 > 0, received {threshold!r}")
+        if rule not in THRESHOLD_RULES:
+            raise InputValidationError(f"rule: expected one of {THRESHOLD_RULES}, received {rule!r}")
+        w = self.calibration_weights_ / self.calibration_weights_.sum()
+        share = float(np.sum(w[self.calibration_scores_ <= threshold]))
+        other = copy.copy(self)
+        other.threshold_, other.threshold_rule_ = float(threshold), rule
+        other.accept_ = min(max(share, 1e-6), 1 - 1e-6)
+        return other
 
     # --------------------------------------------------------------- decide
     def decide(self, X) -> SemanticDecision:
@@ -339,7 +487,7 @@ class MahalanobisScorer:
         finite = np.isfinite(X).all(axis=1)
         score = np.full(X.shape[0], np.inf)
         if finite.any():
-            score[finite] = self._d2(X[finite])
+            score[finite] = _min_d2(X[finite], self.means_, self.whitening_)
         accepted = finite & (score <= self.threshold_)
         reasons = tuple(
             "" if ok else
@@ -352,126 +500,27 @@ class MahalanobisScorer:
         return SemanticDecision(accepted, score, float(self.threshold_), reasons)
 
     # ------------------------------------------------------------ save/load
-    def _arrays(self) -> dict[str, np.ndarray]:
-        return {"mean": self.mean_, "covariance": self.covariance_, "whitening": self.whitening_,
-                "calibration_scores": self.calibration_scores_}
+    def save(self, path):
+        """Write a single ``.npz`` (no pickle), see :func:`flowguard.calibration_file.save_scorer`."""
+        from .calibration_file import save_scorer
 
-    def save(self, path) -> Path:
-        """Write a single ``.npz`` (no pickle): arrays plus JSON metadata.
-
-        The metadata holds the schema version, encoder name and dimension,
-        shrinkage, threshold, accept share, number of prompts, calibration
-        method and a sha256 over the arrays. Written atomically.
-        """
         self._require("threshold_", "calibrated")
-        arrays = self._arrays()
-        meta = {
-            "schema_version": SCHEMA_VERSION,
-            "encoder_name": self.encoder_name,
-            "dim": int(self.n_features_in_),
-            "shrinkage": self.shrinkage,
-            "shrinkage_used": self.shrinkage_,
-            "threshold": self.threshold_,
-            "accept": self.accept_,
-            "n_prompts": int(self.n_prompts_),
-            "calibration_method": self.calibration_method_,
-            "sha256": _checksum(arrays),
-        }
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, metadata=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, path)
-        return path
+        return save_scorer(self, path)
 
     @classmethod
-    def load(cls, path, encoder_name: str | None = None, dim: int | None = None) -> "MahalanobisScorer":
+    def load(cls, path, encoder_name: str | None = None, dim: int | None = None,
+             expected_sha256: str | None = None) -> "MahalanobisScorer":
         """Read a file written by :meth:`save`, checking integrity and compatibility.
 
-        Args:
-            path: the ``.npz``.
-            encoder_name: if given, the file must have been made with this encoder.
-            dim: if given, the file's embedding width must equal it.
-
-        Raises:
-            FileNotFoundError: no such file.
-            CalibrationFileError: truncated/unreadable, missing keys, bad schema.
-            ChecksumMismatchError: arrays do not match the stored checksum.
-            EncoderMismatchError: other encoder or dimension than asked for.
+        See :func:`flowguard.calibration_file.load_scorer` for the checks and
+        the errors (all :class:`~flowguard.errors.CalibrationFileError`).
+        ``expected_sha256`` pins the file's content hash (:func:`file_sha256`).
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"calibration file not found: {path}")
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                present = set(data.files)
-                missing = [k for k in ("metadata", *_ARRAY_KEYS) if k not in present]
-                if missing:
-                    raise CalibrationFileError(f"{path}: missing keys {missing}; re-run flowguard calibrate")
-                raw = {k: data[k] for k in ("metadata", *_ARRAY_KEYS)}
-        except CalibrationFileError:
-            raise
-        except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
-            raise CalibrationFileError(
-                f"{path}: not a readable calibration file (truncated or corrupted: {exc}); "
-                "re-run flowguard calibrate") from None
-        meta = _parse_meta(path, raw.pop("metadata"))
-        if _checksum(raw) != meta["sha256"]:
-            raise ChecksumMismatchError(f"{path}: arrays do not match the stored sha256; the file "
-                                        "was modified or corrupted, re-run flowguard calibrate")
-        if encoder_name is not None and meta["encoder_name"] != encoder_name:
-            raise EncoderMismatchError(
-                f"{path}: made with encoder {meta['encoder_name']!r}, expected {encoder_name!r}; "
-                "calibrate again with this encoder")
-        if dim is not None and meta["dim"] != dim:
-            raise EncoderMismatchError(f"{path}: embedding dim {meta['dim']}, expected {dim}")
-        D = meta["dim"]
-        shapes = {"mean": (D,), "covariance": (D, D), "whitening": (D, D)}
-        for k, shp in shapes.items():
-            if raw[k].shape != shp or raw[k].dtype != np.float64:
-                raise CalibrationFileError(f"{path}: array {k!r} is {raw[k].dtype}{raw[k].shape}, "
-                                           f"expected float64{shp}")
-        obj = cls(meta["shrinkage"], meta["encoder_name"])
-        obj.mean_, obj.covariance_, obj.whitening_ = raw["mean"], raw["covariance"], raw["whitening"]
-        obj.calibration_scores_ = raw["calibration_scores"]
-        obj.shrinkage_ = meta["shrinkage_used"]
-        obj.n_features_in_ = D
-        obj.n_prompts_ = meta["n_prompts"]
-        obj.threshold_ = meta["threshold"]
-        obj.accept_ = meta["accept"]
-        obj.calibration_method_ = meta["calibration_method"]
-        return obj
+        from .calibration_file import load_scorer
+
+        return load_scorer(cls, path, encoder_name=encoder_name, dim=dim, expected_sha256=expected_sha256)
 
 
-def _checksum(arrays: dict[str, np.ndarray]) -> str:
-    h = hashlib.sha256()
-    for k in sorted(arrays):
-        a = np.ascontiguousarray(arrays[k])
-        h.update(f"{k}:{a.dtype.str}:{a.shape};".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-_META_TYPES = {"schema_version": int, "encoder_name": (str, type(None)), "dim": int,
-               "shrinkage": (str, int, float), "shrinkage_used": (int, float),
-               "threshold": (int, float), "accept": (int, float), "n_prompts": int,
-               "calibration_method": str, "sha256": str}
-
-
-def _parse_meta(path: Path, raw: np.ndarray) -> dict:
-    try:
-        meta = json.loads(str(raw[()]))
-    except (ValueError, TypeError) as exc:
-        raise CalibrationFileError(f"{path}: metadata is not valid JSON ({exc})") from None
-    if not isinstance(meta, dict):
-        raise CalibrationFileError(f"{path}: metadata must be a JSON object")
-    if meta.get("schema_version") != SCHEMA_VERSION:
-        raise CalibrationFileError(f"{path}: schema_version {meta.get('schema_version')!r}, this "
-                                   f"flowguard reads {SCHEMA_VERSION}; re-run flowguard calibrate")
-    for k, t in _META_TYPES.items():
-        if k not in meta or not isinstance(meta[k], t) or isinstance(meta[k], bool):
-            raise CalibrationFileError(f"{path}: metadata key {k!r} missing or of the wrong type")
-    if meta["calibration_method"] not in _METHODS:
-        raise CalibrationFileError(f"{path}: unknown calibration_method {meta['calibration_method']!r}")
-    return meta
+def _check_accept(accept) -> None:
+    if not (isinstance(accept, (int, float)) and not isinstance(accept, bool) and 0.0 < float(accept) < 1.0):
+        raise InputValidationError(f"accept: expected a float in (0, 1), received {accept!r}")
