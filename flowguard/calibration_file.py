@@ -170,34 +170,31 @@ def _parse_npy(path: Path, name: str, raw: bytes) -> np.ndarray:
     return arr.reshape(shape, order="F" if fortran else "C")
 
 
-def _read_members(path: Path, data: bytes) -> dict[str, np.ndarray]:
+def _open_zip(path: Path, data: bytes) -> zipfile.ZipFile:
     if not data.startswith(b"PK\x03\x04"):
         raise CalibrationFormatError(f"{path}: not an .npz calibration file (no zip signature); "
                                      "give the file `flowguard calibrate` wrote")
     try:
-        zf = zipfile.ZipFile(io.BytesIO(data))
+        return zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile as exc:
         raise CalibrationFileTruncatedError(f"{path}: damaged or truncated .npz ({exc}); {_RERUN}") from None
-    out = {}
-    with zf:
-        names = set(zf.namelist())
-        missing = [k for k in ("metadata", *ARRAY_KEYS) if f"{k}.npy" not in names]
-        if missing:
-            raise CalibrationFormatError(f"{path}: missing arrays {missing}; {_RERUN}")
-        for key in ("metadata", *ARRAY_KEYS):
-            info = zf.getinfo(f"{key}.npy")
-            if info.file_size > MAX_FILE_BYTES:
-                raise CalibrationFileTooLargeError(f"{path}: member {key!r} declares {info.file_size} bytes")
-            try:
-                with zf.open(info) as member:
-                    raw = member.read(MAX_FILE_BYTES + 1)
-            except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-                raise CalibrationFileTruncatedError(f"{path}: member {key!r} is damaged ({exc}); "
-                                                    f"{_RERUN}") from None
-            except NotImplementedError as exc:
-                raise CalibrationFormatError(f"{path}: member {key!r}: {exc}") from None
-            out[key] = _parse_npy(path, key, raw)
-    return out
+
+
+def _read_member(path: Path, zf: zipfile.ZipFile, key: str) -> np.ndarray:
+    try:
+        info = zf.getinfo(f"{key}.npy")
+    except KeyError:
+        raise CalibrationFormatError(f"{path}: missing array {key!r}; {_RERUN}") from None
+    if info.file_size > MAX_FILE_BYTES:
+        raise CalibrationFileTooLargeError(f"{path}: member {key!r} declares {info.file_size} bytes")
+    try:
+        with zf.open(info) as member:
+            raw = member.read(MAX_FILE_BYTES + 1)
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        raise CalibrationFileTruncatedError(f"{path}: member {key!r} is damaged ({exc}); {_RERUN}") from None
+    except NotImplementedError as exc:  # an unsupported compression method
+        raise CalibrationFormatError(f"{path}: member {key!r}: {exc}") from None
+    return _parse_npy(path, key, raw)
 
 
 def _parse_meta(path: Path, raw: np.ndarray) -> dict:
@@ -289,8 +286,10 @@ def load_scorer(cls, path, encoder_name: str | None = None, dim: int | None = No
         raise CalibrationHashMismatchError(
             f"{path}: sha256 {digest} differs from the pinned {expected_sha256}; use the pinned file, "
             "or pin this one after checking where it came from")
-    members = _read_members(path, data)
-    meta = _parse_meta(path, members.pop("metadata"))
+    with _open_zip(path, data) as zf:
+        # Metadata first: a file of another schema is refused by its version, not by what it lacks.
+        meta = _parse_meta(path, _read_member(path, zf, "metadata"))
+        members = {k: _read_member(path, zf, k) for k in ARRAY_KEYS}
     if content_checksum(meta, members) != meta["sha256"]:
         raise ChecksumMismatchError(f"{path}: metadata or arrays do not match the stored sha256; the file "
                                     f"was modified or corrupted, {_RERUN}")

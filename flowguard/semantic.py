@@ -106,7 +106,7 @@ def _shrunk_covariance(R: np.ndarray, shrinkage, centered: bool) -> tuple[np.nda
 
     ``centered=True`` treats R as residuals already centred (class-conditional).
     """
-    from sklearn.covariance import OAS, LedoitWolf, empirical_covariance, shrunk_covariance
+    from sklearn.covariance import OAS, LedoitWolf
 
     if shrinkage == "ledoit-wolf":
         est = LedoitWolf(store_precision=False, assume_centered=centered).fit(R)
@@ -114,8 +114,14 @@ def _shrunk_covariance(R: np.ndarray, shrinkage, centered: bool) -> tuple[np.nda
     if shrinkage == "oas":
         est = OAS(store_precision=False, assume_centered=centered).fit(R)
         return est.covariance_, float(est.shrinkage_)
-    emp = empirical_covariance(R, assume_centered=centered)
-    return shrunk_covariance(emp, shrinkage=float(shrinkage)), float(shrinkage)
+    # A fixed coefficient is sklearn's shrunk_covariance((1-s) S + s tr(S)/D I), written
+    # out because leave-one-out calls it N times and sklearn's input checks dominate.
+    s = float(shrinkage)
+    C = R if centered else R - R.mean(axis=0)
+    emp = C.T @ C / R.shape[0]
+    out = (1.0 - s) * emp
+    out.flat[:: emp.shape[0] + 1] += s * np.trace(emp) / emp.shape[0]
+    return out, s
 
 
 def _whitening_factor(cov: np.ndarray) -> np.ndarray | None:

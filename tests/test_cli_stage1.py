@@ -45,12 +45,63 @@ def test_calibrate_prints_table_writes_file_and_report(toy, tmp_path, capsys):
     out = tmp_path / "s1.npz"
     assert _calibrate(toy, "--out", str(out), "--report", str(tmp_path / "rep")) == 0
     text = capsys.readouterr().out
-    assert "| ood_far | 30 | 1.000 | 0.0% | 0.0% |" in text
-    assert "accept @ tau_95" in text and "accept @ tau_90" in text and "| val | 40 |" in text
+    assert "| ood_far | 30 | 1.000 (1.000-1.000) | 0.0% | 0.0% | 0.0% |" in text
+    assert "accept @ tau_95 | accept @ tau_90 | accept @ tau_f1" in text and "| val | 40 |" in text
     s = MahalanobisScorer.load(out, encoder_name="toyenc", dim=16)
     assert s.calibration_method_ == "crossfit" and s.n_prompts_ == 80 and s.accept_ == 0.95
+    assert not s.class_conditional and s.threshold_rule_ == "accept"
     assert {p.name for p in (tmp_path / "rep").iterdir()} == {
         "stage1_table.csv", "stage1_scores.csv", "stage1_scores.png", "stage1_roc.png"}
+
+
+@pytest.fixture(scope="module")
+def toy_actions(toy):
+    """The toy training prompts as a TSV: 20 actions of 4 phrasings each, plus a 'clip' column."""
+    rows = [f"clip{i}\tact{i % 20}\ttrain prompt {i}" for i in range(80)]
+    (toy / "train.tsv").write_text("clip\taction\tprompt\n" + "\n".join(rows) + "\n")
+    return toy / "train.tsv"
+
+
+def test_calibrate_with_actions_is_action_aware_and_class_conditional(toy, toy_actions, tmp_path, capsys):
+    out = tmp_path / "cc.npz"
+    assert main(["calibrate", "--prompts", str(toy_actions), "--encoder", "precomputed",
+                 "--encoder-path", str(toy / "toyenc.npz"), "--out", str(out)]) == 0
+    assert "class-conditional score" in capsys.readouterr().out
+    s = MahalanobisScorer.load(out)
+    assert s.class_conditional and s.calibration_method_ == "loo" and len(s.classes_) == 20
+    np.testing.assert_allclose(s.calibration_weights_, 1 / 4)
+    assert main(["calibrate", "--prompts", str(toy_actions), "--ignore-actions", "--encoder", "precomputed",
+                 "--encoder-path", str(toy / "toyenc.npz"), "--out", str(out), "--force"]) == 0
+    plain = MahalanobisScorer.load(out)
+    assert not plain.class_conditional and plain.calibration_method_ == "crossfit"
+    assert "no actions given" in capsys.readouterr().err
+
+
+def test_threshold_f1_saves_the_f1_optimal_tau(toy, tmp_path, capsys):
+    out = tmp_path / "f1.npz"
+    assert _calibrate(toy, "--out", str(out), "--threshold", "f1") == 0
+    text = capsys.readouterr().out
+    s = MahalanobisScorer.load(out)
+    assert s.threshold_rule_ == "f1" and f"tau_f1 = {s.threshold_:.1f}" in text
+    assert f"threshold f1: tau = {s.threshold_:.1f}" in text
+    assert main(["calibrate", "--prompts", str(toy / "train.txt"), "--threshold", "f1", "--encoder",
+                 "precomputed", "--encoder-path", str(toy / "toyenc.npz"), "--out", str(tmp_path / "x.npz")]) == 2
+    assert "--threshold f1 needs" in capsys.readouterr().err
+
+
+def test_out_defaults_to_the_working_directory_and_is_never_overwritten(toy, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = ["calibrate", "--prompts", str(toy / "train.txt"), "--encoder", "precomputed",
+            "--encoder-path", str(toy / "toyenc.npz")]
+    assert main(args) == 0
+    assert "wrote stage1_precomputed.npz" in capsys.readouterr().out
+    before = (tmp_path / "stage1_precomputed.npz").read_bytes()
+    assert main(args + ["--accept", "0.9"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "exists; pass --force" in err
+    assert (tmp_path / "stage1_precomputed.npz").read_bytes() == before
+    assert main(args + ["--accept", "0.9", "--force"]) == 0
+    assert MahalanobisScorer.load(tmp_path / "stage1_precomputed.npz").accept_ == 0.9
 
 
 def test_score_json_one_object_per_line(toy, tmp_path, capsys):
@@ -94,7 +145,7 @@ def test_input_errors_exit_2(toy, tmp_path, capsys):
 
 def test_subprocess_exit_codes(toy, tmp_path):
     out = tmp_path / "s1.npz"
-    assert _calibrate(toy, "--out", str(out)) == 0
+    assert _calibrate(toy, "--out", str(out), "--force") == 0
     cmd = [sys.executable, "-m", "flowguard.cli", "score", "--calibration", str(out),
            "--encoder-path", str(toy / "toyenc.npz"), "--prompts", str(toy / "val.txt")]
     ok = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
@@ -116,4 +167,5 @@ def test_shipped_calibration_gates_the_demo_prompts(tmp_path, capsys, monkeypatc
     assert got == {"walk forward": True, "squat down": True, "stand still": True,
                    "double backflip": False, "crochet a sweater": False}
     meta = MahalanobisScorer.load(SHIPPED, encoder_name="all-MiniLM-L6-v2", dim=384)
-    assert meta.calibration_method_ == "crossfit" and meta.accept_ == 0.95
+    assert meta.calibration_method_ == "loo" and meta.accept_ == 0.95 and meta.class_conditional
+    assert len(meta.classes_) == 26  # the 25 actions of labels.tsv and stand

@@ -43,9 +43,10 @@ def add_parser(sub) -> None:
     p.add_argument("--encoder", default="minilm", choices=("minilm", "clip", "precomputed"))
     p.add_argument("--encoder-path", type=Path, help="CLIP checkpoint or precomputed .npz table")
     p.add_argument("--shrinkage", default="ledoit-wolf", help="'ledoit-wolf', 'oas' or a float in [0, 1]")
-    p.add_argument("--method", choices=("loo", "crossfit", "holdout", "in-sample"), default="loo",
-                   help="loo (default: leave-one-out, action-aware with actions), crossfit (K-fold), "
-                        "holdout (needs --val) or in-sample (biased, the paper's)")
+    p.add_argument("--method", choices=("auto", "loo", "crossfit", "holdout", "in-sample"), default="auto",
+                   help="auto (default): loo with actions, crossfit without (the measured choice, docs/stage1.md); "
+                        "loo: leave-one-out, action-aware with actions; crossfit: repeated K-fold; "
+                        "holdout (needs --val); in-sample (biased, the paper's)")
     p.add_argument("--n-splits", type=int, default=5, help="folds for crossfit (default 5)")
     p.add_argument("--n-repeats", type=int, default=10, help="repeated K-fold rounds pooled for crossfit (default 10)")
     p.add_argument("--seed", type=int, default=0)
@@ -160,9 +161,10 @@ def _warnings(train, scorer) -> list[str]:
             notes.append(f"{len(single) + unlabelled} prompt(s) are the only phrasing of their action "
                          f"({', '.join(single[:5]) or 'no action given'}{', ...' if len(single) > 5 else ''}): "
                          "fitted, but left out of the threshold; give each action >= 2 phrasings")
-    elif scorer.calibration_method_ == "loo":
-        notes.append("no actions given: each left-out prompt loses a sibling phrasing, so tau tends to sit "
-                     "above the promise; a TSV with an 'action' column calibrates tighter")
+    elif scorer.calibration_method_ in ("loo", "crossfit"):
+        notes.append("no actions given: a left-out prompt loses its sibling phrasings, so with few phrasings "
+                     "per action tau sits above the promise (docs/stage1.md); a TSV with an 'action' column "
+                     "calibrates tighter")
     return notes
 
 
@@ -179,6 +181,8 @@ def run(args) -> int:
 
         raise InputValidationError("--score class-conditional needs prompts with an 'action' column")
     method = args.method
+    if method == "auto":
+        method = "loo" if train.has_actions else "crossfit"
     if method == "loo" and len(train) > LOO_MAX_PROMPTS:
         method = "crossfit"
         print(f"note: {len(train)} prompts > {LOO_MAX_PROMPTS}: using --method crossfit", file=sys.stderr)
