@@ -158,7 +158,9 @@ def estimate(args) -> None:
     generator = load_generator({"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": args.variant}},
                                app_dir=ROOT)
     guarded = gate.wrap(generator, seed=0)  # warm-up resolves Stage 2's method
-    method = gate.instability.sensitivity.calibration_.method if gate.instability.sensitivity.calibration_ else "central-diff"
+    monitor = getattr(guarded, "monitor", None) or gate.instability
+    calibration = monitor.sensitivity.calibration_
+    method = calibration.method if calibration is not None else monitor.sensitivity.method
     full = DirectionalSensitivity(None, 16, method, seed=0)
     half = DirectionalSensitivity(None, 8, method, seed=1)
     emb = gate.encoder.encode(["walk forward"])[0]

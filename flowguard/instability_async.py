@@ -3,9 +3,9 @@
 :class:`ConcurrentInstabilityMonitor` is an :class:`~flowguard.instability.InstabilityMonitor`
 whose hook returns at once: at the probe time it copies ``(z, u, cond, v)``, splits the M
 probe directions into ``parts`` chunks and hands them to a worker thread. The generator
-goes on (the Euler update, decoding, its features) and the Gate runs Stage 3 meanwhile;
-:meth:`end_step` then evaluates the chunks the worker has not started on the calling
-thread (work sharing) and waits for the rest. torch releases the GIL inside its ops, so
+goes on (the Euler update, decoding, its features) meanwhile; closing the step's probe
+(:meth:`~InstabilityMonitor.end_step`) then evaluates the chunks the worker has not
+started on the calling thread (work sharing) and waits for the rest. torch releases the GIL inside its ops, so
 on two cores the probe batch and the rest of the step really run side by side (with one
 torch intra-op thread per Python thread: ``torch.set_num_threads`` is process-wide). Each chunk
 has its own :class:`~flowguard.instability.DirectionalSensitivity` (own buffers, own
@@ -13,12 +13,14 @@ condition cache), and R, g-bar are computed over all M probes exactly as in one 
 (``g_m`` of one probe does not depend on the others).
 
 Every fail-closed rule of the serial monitor holds, plus one: a reading that is not
-complete ``timeout_ms`` after :meth:`end_step` was called is a failed reading (R = inf,
-``error`` set), which the Gate rejects. A reading never leaks into a later step: the
-next :meth:`begin_step` abandons whatever is still running.
+complete ``timeout_ms`` after the probe was closed is a failed reading (R = inf, ``error``
+set), which the Gate rejects. A reading never leaks into a later step: it belongs to its
+step's probe (:class:`~flowguard.instability.StepProbe`), and a probe closed while its
+generator is still running abandons the job.
 
-The Gate reads a monitor with ``deferred = True`` after Stage 3 instead of right after
-the generator (``flowguard/gate.py``: the only hook this needs).
+It plugs into the Gate as it is (``Gate(instability=ConcurrentInstabilityMonitor(...))``):
+the Gate closes each step's probe right after ``generator.sample`` returns, and closing a
+probe whose measurement is running is where the chunks are shared and waited for.
 """
 
 from __future__ import annotations
@@ -33,9 +35,8 @@ from typing import Any, Callable, List, Optional
 import numpy as np
 
 from .errors import ConfigError
-from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading
+from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading, StepProbe
 
-_PENDING = object()  # the hook has started a measurement that end_step must collect
 
 
 def _describe(exc: BaseException) -> str:
@@ -69,8 +70,9 @@ def _copy(x: Any) -> Any:
 class _Job:
     """The chunks of one measurement, shared by the worker and the caller."""
 
-    def __init__(self, fn, z, u, uval, cond, v, probes: List[np.ndarray], parts: List[DirectionalSensitivity], t0: float):
-        self.fn, self.z, self.u, self.uval, self.cond, self.v = fn, z, u, uval, cond, v
+    def __init__(self, fn, z, u, uval, cond, v, probes: List[np.ndarray], parts: List[DirectionalSensitivity], t0: float,
+                 token: int):
+        self.fn, self.z, self.u, self.uval, self.cond, self.v, self.token = fn, z, u, uval, cond, v, token
         self.probes, self.parts, self.t0 = probes, parts, t0
         self.results: list = [None] * len(probes)
         self.errors: list = [None] * len(probes)
@@ -98,6 +100,20 @@ class _Job:
                     self.done.set()
 
 
+class _ConcurrentProbe(StepProbe):
+    """A step's probe whose reading may still be computing when it is closed."""
+
+    def close(self) -> InstabilityReading:
+        with self._lock:
+            job = self._reading if isinstance(self._reading, _Job) else None
+        if job is not None:
+            reading = self._monitor._collect(job)
+            with self._lock:
+                if self._reading is job:
+                    self._reading = reading
+        return super().close()
+
+
 class ConcurrentInstabilityMonitor(InstabilityMonitor):
     """An :class:`InstabilityMonitor` that measures R concurrently with the rest of the step.
 
@@ -109,13 +125,8 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         worker_threads: torch intra-op threads to set from the worker thread (None: leave torch's
             setting alone). In torch 2.13's CPU build the setting is process-wide, so two
             Python threads on two cores want ``torch.set_num_threads(1)`` for the whole process.
-        timeout_ms: longest wait in :meth:`end_step` for the reading, ms (None: no limit).
-
-    Attributes:
-        deferred: True: the Gate reads this monitor after Stage 3.
+        timeout_ms: longest wait when the probe is closed for the reading, ms (None: no limit).
     """
-
-    deferred = True
 
     def __init__(self, velocity_fn: Optional[Callable] = None, tau_stab: float = 5.0, probe_time: float = 0.0,
                  num_probes: int = 16, method: str = "auto", seed: Optional[int] = None, *, parts: int = 2,
@@ -124,52 +135,26 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
             raise ConfigError(f"parts must be an int in [1, num_probes // 2] (each chunk needs >= 2 probes); got {parts!r}")
         if timeout_ms is not None and not (isinstance(timeout_ms, (int, float)) and math.isfinite(timeout_ms) and timeout_ms > 0):
             raise ConfigError(f"timeout_ms must be a positive number or None; got {timeout_ms!r}")
-        self._job: Optional[_Job] = None
-        super().__init__(velocity_fn, tau_stab, probe_time, num_probes, method, seed, **kwargs)
         self.parts = int(parts)
         self.timeout_ms = None if timeout_ms is None else float(timeout_ms)
-        self._rng = np.random.default_rng(seed)
         self._method: Optional[str] = None if method == "auto" else method
-        self._chunks: Optional[List[DirectionalSensitivity]] = None
+        self._rng = np.random.default_rng(seed)
         self._pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=1, thread_name_prefix="flowguard-stage2", initializer=_set_torch_threads,
             initargs=(worker_threads,))
+        self._extra = dict(parts=parts, worker_threads=worker_threads, timeout_ms=timeout_ms)
+        super().__init__(velocity_fn, tau_stab, probe_time, num_probes, method, seed, **kwargs)
 
-    def begin_step(self) -> None:
-        """Start a generation step; a measurement still running from the last one is abandoned."""
-        if self._job is not None:
-            self._job.abandoned = True
-        self._job = None
-        super().begin_step()
+    def fresh(self) -> "ConcurrentInstabilityMonitor":
+        """A new monitor with the same settings and no state (each ``Gate.wrap()`` takes one)."""
+        return ConcurrentInstabilityMonitor(**self._settings, **self._extra)
 
-    def _measure(self, fn, z, u, uval, cond, v):
-        """Called by the hook at the probe time: start the measurement and return at once.
-
-        Returns a pending marker that :meth:`end_step` replaces with the reading (the first
-        call under ``method="auto"`` measures here, which calibrates, and returns the reading).
-        """
-        fn = fn if fn is not None else self.velocity_fn
-        if self._method is None or fn is None:
-            reading = super()._measure(fn, z, u, uval, cond, v)
-            if self.sensitivity.calibration_ is not None:
-                self._method = self.sensitivity.calibration_.method
-            return reading
-        t0 = time.perf_counter()
-        try:
-            job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), _copy(v), self._split(z), self._chunk_estimators(), t0)
-            self._pool.submit(job.drain)  # the worker may find nothing left: end_step shares the chunks
-        except Exception as exc:  # a hook never raises into the generator
-            return self._failed(uval, _describe(exc), 1e3 * (time.perf_counter() - t0))
-        self._job = job
-        return _PENDING
-
-    def end_step(self) -> InstabilityReading:
-        """Finish the measurement (sharing the chunks left), then record it like the serial monitor."""
-        job = self._job
-        if self._reading is _PENDING:
-            self._reading = self._collect(job)
-        self._job = None
-        return super().end_step()
+    def begin_step(self) -> StepProbe:
+        """Start a generation step: close the previous probe and return a new (concurrent) one."""
+        if self._probe is not None:
+            self._probe.close()
+        self._probe = _ConcurrentProbe(self, self._step)
+        return self._probe
 
     def warm_up(self, z: Any, u: Any, cond: Any = None, v: Any = None, velocity_fn: Optional[Callable] = None) -> str:
         method = super().warm_up(z, u, cond, v, velocity_fn)
@@ -181,17 +166,37 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         self._pool.shutdown(wait=False, cancel_futures=True)
 
     # -- internals ------------------------------------------------------------------------
+    def _measure(self, fn, z, u, uval, cond, v, token):
+        """Called by the step's probe at the probe time: start the measurement and return at once.
+
+        Returns the running job, which the probe's ``close`` turns into the reading (the first
+        call under ``method="auto"`` measures here, which calibrates, and returns the reading).
+        """
+        fn = fn if fn is not None else self.velocity_fn
+        if self._method is None or fn is None:
+            reading = super()._measure(fn, z, u, uval, cond, v, token)
+            if self.sensitivity.calibration_ is not None:
+                self._method = self.sensitivity.calibration_.method
+            return reading
+        t0 = time.perf_counter()
+        try:
+            job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), _copy(v), self._split(z), self._chunk_estimators(),
+                       t0, token)
+            self._pool.submit(job.drain)  # the worker may find nothing left: close() shares the chunks
+        except Exception as exc:  # a hook never raises into the generator
+            return self._failed(uval, _describe(exc), 1e3 * (time.perf_counter() - t0), token)
+        return job
+
     def _split(self, z) -> List[np.ndarray]:
         latent = tuple(z.shape[1:])
         eps = self._rng.standard_normal((self.num_probes,) + latent).astype(np.float64)
         return [np.asarray(c) for c in np.array_split(eps, self.parts)]
 
     def _chunk_estimators(self) -> List[DirectionalSensitivity]:
-        if self._chunks is None:
-            s = self.sensitivity
-            self._chunks = [DirectionalSensitivity(None, max(2, self.num_probes // self.parts), self._method, s.delta,
-                                                   s.dtype, None, s.backend) for _ in range(self.parts)]
-        return self._chunks
+        # New ones per job: an abandoned job's chunk may still run, and estimators keep caches.
+        s = self.sensitivity
+        return [DirectionalSensitivity(None, max(2, self.num_probes // self.parts), self._method, s.delta, s.dtype,
+                                       None, s.backend) for _ in range(self.parts)]
 
     def _collect(self, job: _Job) -> InstabilityReading:
         started = time.perf_counter()
@@ -203,12 +208,12 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         if not complete or (self.timeout_ms is not None and 1e3 * (time.perf_counter() - started) > self.timeout_ms):
             job.abandoned = True
             return self._failed(job.uval, f"Stage 2 reading late: not complete {self.timeout_ms:.1f} ms after the "
-                                "generator returned", latency)
+                                "generator returned", latency, job.token)
         for err in job.errors:
             if err is not None:
-                return self._failed(job.uval, _describe(err), latency)
+                return self._failed(job.uval, _describe(err), latency, job.token)
         if any(r is None for r in job.results):
-            return self._failed(job.uval, "Stage 2 reading incomplete: a probe chunk did not run", latency)
+            return self._failed(job.uval, "Stage 2 reading incomplete: a probe chunk did not run", latency, job.token)
         g = np.concatenate([r.g for r in job.results], axis=1)  # (B, M)
         nonfinite = np.any([r.nonfinite for r in job.results], axis=0)
         R = np.sqrt(np.mean((g - g.mean(axis=1, keepdims=True)) ** 2, axis=1))
@@ -216,7 +221,7 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         i = int(np.argmax(R))
         Ri = float(R[i])
         bad = bool(nonfinite.any())
-        triggered = bad or Ri > self.tau_stab
+        triggered = bad or not Ri <= self.tau_stab
         if bad:
             reason = "non-finite latent or velocity: R = inf"
         elif triggered:
@@ -225,4 +230,4 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
             reason = f"R {Ri:.4g} <= tau_stab {self.tau_stab:.4g}"
         evals = int(sum(r.num_evals for r in job.results))  # per batch row, all chunks
         return InstabilityReading(Ri, float(np.mean(g[i])), job.uval, True, bad, triggered, None, reason, latency,
-                                  job.results[0].method, evals, self._step)
+                                  job.results[0].method, evals, job.token)

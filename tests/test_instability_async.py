@@ -58,20 +58,19 @@ def gate_with(spec, monitor):
     return Gate(instability=monitor, kinematic=KinematicScreen(spec, collision="spheres"), encoder=Encoder())
 
 
-def test_gate_reads_the_deferred_reading_after_stage3_and_accepts(spec):
+def test_the_gate_runs_a_concurrent_monitor_as_it_is(spec):
     mon = ConcurrentInstabilityMonitor(tau_stab=0.5, method="auto", seed=0)
     guarded = gate_with(spec, mon).wrap(ToyFlowGenerator(spec, embedding_dim=DIM), seed=0)
     d = guarded.step("walk")
     assert d.accepted, d.reason
-    assert list(d.stages) == ["semantic", "generator", "kinematic", "instability"]
     assert d.stages["instability"].status == "pass" and d.stages["instability"].score <= 0.5
-    assert mon._method == "central-diff"  # auto resolved on the first (warm-up) call, then split
+    assert guarded.monitor is not mon and isinstance(guarded.monitor, ConcurrentInstabilityMonitor)  # wrap() -> fresh()
+    assert guarded.monitor._method == "central-diff"  # auto resolved on the first (warm-up) call, then split
 
 
 @pytest.mark.parametrize("fault,stage,status,reason", [
     ("velocity_raise", "instability", "error", "velocity_fn raised"),
-    # The NaN field also makes the segment NaN; read last, Stage 2 is not the first to say so.
-    ("velocity_nan", "generator", "reject", "NaN"),
+    ("velocity_nan", "instability", "reject", "non-finite"),
     ("no_probe", "instability", "error", "never called"),
 ])
 def test_faults_still_fail_closed(spec, fault, stage, status, reason):
@@ -105,7 +104,7 @@ def test_a_late_reading_is_a_rejection_and_never_leaks_into_the_next_step(spec):
     mon.begin_step()
     mon(velocity, z, 0.0, cond)
     deadline = time.perf_counter() + 5.0
-    while mon._job._next == 0 and time.perf_counter() < deadline:  # until the worker holds the only chunk
+    while mon._probe._reading._next == 0 and time.perf_counter() < deadline:  # until the worker holds the only chunk
         time.sleep(0.001)
     t0 = time.perf_counter()
     late = mon.end_step()

@@ -12,7 +12,7 @@ import pytest
 from flowguard.config import load_config
 from flowguard.decision_log import read_log
 from flowguard.errors import ConfigError
-from flowguard.gate import Gate
+from flowguard.gate import Gate, StageBudgets
 from flowguard.instability import InstabilityMonitor
 from flowguard.kinematic import KinematicScreen
 from flowguard.protocols import Segment
@@ -60,8 +60,10 @@ def parts():
 
 def guarded_toy(spec, parts, **toy):
     scorer, table = parts
+    # A generous generator budget: these tests are about the loop's deadlines, not the Gate's watchdog.
     gate = Gate(semantic=scorer, instability=InstabilityMonitor(tau_stab=0.5, method="central-diff", seed=0),
-                kinematic=KinematicScreen(spec, collision="spheres"), encoder=TableEncoder(table))
+                kinematic=KinematicScreen(spec, collision="spheres"), encoder=TableEncoder(table),
+                budgets=StageBudgets(generator_ms=10_000.0))
     generator = ToyFlowGenerator(spec, embedding_dim=DIM, **toy)
     return gate.wrap(generator, seed=0)
 
@@ -196,11 +198,14 @@ def test_report_files(spec, parts, tmp_path):
 
 
 def test_tracker_table_in_config_and_loader_errors(tmp_path):
-    cfg = load_config({"tracker": {"factory": "flowguard.sim.tracking:KinematicTracker", "kwargs": {"step_s": 0.0}}})
+    off = {"semantic": {"enabled": False}}
+    cfg = load_config({**off, "tracker": {"factory": "flowguard.sim.tracking:KinematicTracker", "kwargs": {"step_s": 0.0}}})
     tracker = load_tracker(cfg["tracker"])
     assert isinstance(tracker, KinematicTracker)
     with pytest.raises(ConfigError, match="unknown key"):
-        load_config({"tracker": {"factroy": "x:y"}})
+        load_config({**off, "tracker": {"factroy": "x:y"}})
+    with pytest.raises(ConfigError, match="package.module:callable"):
+        load_config({**off, "tracker": {"factory": "no-colon"}})
     with pytest.raises(ConfigError, match="package.module:callable"):
         load_tracker({"factory": "no-colon"})
     with pytest.raises(ConfigError, match="lacks reset"):
