@@ -35,7 +35,7 @@ def main() -> None:
     from flowguard.config import load_generator
     from flowguard.testing import ToyFlowGenerator
 
-    gate = default_gate()
+    gate = default_gate(app_dir=ROOT)
     if args.generator == "reference":
         generator = load_generator({"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": args.variant}}, app_dir=ROOT)
         name = f"SafeFlow ({args.variant})"

@@ -6,26 +6,34 @@ way Pinocchio splits ``Model`` from ``Data``.
 
 Two constructors:
 
-* :meth:`RobotSpec.g1` reads the numbers shipped in ``g1_limits/`` (generated from
-  the URDF by ``python g1_limits/generate.py``).
+* :meth:`RobotSpec.g1` reads the numbers shipped inside the package
+  (``flowguard/robots/g1/``, read with :mod:`importlib.resources`; generated from
+  the URDF by the repository's ``python g1_limits/generate.py``).
 * :meth:`RobotSpec.from_urdf` derives them from any URDF with the same code.
 
 Pinocchio and Coal are imported inside the methods that need them, so reading the
-limits alone costs only numpy and tomllib.
+limits alone costs only numpy and tomllib (``tomli`` on Python 3.10).
 """
 
 from __future__ import annotations
 
 import os
 import sys
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
 from flowguard.errors import RobotModelError, require
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10: the same parser from PyPI (a dependency with a version marker)
+    import tomli as tomllib
+
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
 
 #: Environment variable that overrides the folder holding the G1 data files.
 G1_LIMITS_ENV = "FLOWGUARD_G1_LIMITS"
@@ -41,14 +49,14 @@ def _readonly(a: Any, dtype=np.float64) -> np.ndarray:
     return arr
 
 
-def default_g1_limits_dir() -> Path:
-    """Folder of the shipped G1 data: ``$FLOWGUARD_G1_LIMITS`` or ``<repo>/g1_limits``."""
+def default_g1_limits_dir() -> "Path | Traversable":
+    """Folder of the G1 data: ``$FLOWGUARD_G1_LIMITS`` or the package's ``flowguard/robots/g1``."""
     env = os.environ.get(G1_LIMITS_ENV)
     if env:
         return Path(env)
-    import flowguard
+    from flowguard.robots import shipped_data
 
-    return Path(flowguard.__file__).resolve().parents[1] / "g1_limits"
+    return shipped_data("g1")
 
 
 def example_robot_data_dir() -> Path:
@@ -130,7 +138,7 @@ class SphereModel:
         return self.radii[self.pairs[:, 0]] + self.radii[self.pairs[:, 1]] + self.margin
 
     @classmethod
-    def from_toml(cls, path: str | Path) -> "SphereModel":
+    def from_toml(cls, path: "str | Path | Traversable") -> "SphereModel":
         """Read ``collision_spheres.toml`` (schema in ``g1_limits/README.md``).
 
         Raises:
@@ -147,22 +155,23 @@ class SphereModel:
             pairs = np.array([[index[p["a"]], index[p["b"]]] for p in data["pair"]], int)
             margin = float(data.get("margin", 0.0))
         except (KeyError, TypeError, ValueError) as exc:
-            raise RobotModelError(f"{path}: malformed sphere model ({exc!r}); see g1_limits/README.md") from exc
+            raise RobotModelError(f"{path}: malformed sphere model ({exc!r}); schemas in g1_limits/README.md") from exc
         if len(set(names)) != len(names) or offsets.shape != (len(names), 3) or (radii <= 0).any() or margin < 0:
             raise RobotModelError(f"{path}: sphere names must be unique, offsets (3,), radii > 0, margin >= 0")
         return cls(names, links, _readonly(offsets), _readonly(radii), _readonly(pairs, int), margin)
 
 
-def _load_toml(path: str | Path) -> dict:
-    path = Path(path)
+def _load_toml(path: "str | Path | Traversable") -> dict:
+    """Parse a TOML file given as a path or a package resource (``Traversable``)."""
+    if isinstance(path, str):
+        path = Path(path)
     if not path.is_file():
         raise RobotModelError(
             f"robot data file {path} not found; regenerate with 'python g1_limits/generate.py' "
             f"or point {G1_LIMITS_ENV} at a folder holding it"
         )
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise RobotModelError(f"{path}: not valid TOML ({exc})") from exc
 
@@ -226,20 +235,23 @@ class RobotSpec:
 
     # ---------------------------------------------------------------- constructors
     @classmethod
-    def g1(cls, limits_dir: str | Path | None = None, urdf_path: str | Path | None = None) -> "RobotSpec":
-        """The Unitree G1 29-DoF from the data shipped in ``g1_limits/``.
+    def g1(cls, limits_dir: "str | Path | Traversable | None" = None,
+           urdf_path: str | Path | None = None) -> "RobotSpec":
+        """The Unitree G1 29-DoF from the data shipped in the package (``flowguard/robots/g1``).
 
         Args:
             limits_dir: folder with ``g1_29dof.toml``, ``collision_spheres.toml`` and
                 ``allowed_collision_pairs.toml``; default ``$FLOWGUARD_G1_LIMITS`` or
-                the repository's ``g1_limits/``.
+                the package's own copy (works from a wheel).
             urdf_path: G1 URDF; default ``$FLOWGUARD_G1_URDF`` or example-robot-data's.
                 Resolved lazily: the limits load without the URDF.
 
         Raises:
             RobotModelError: a data file is missing or malformed.
         """
-        d = Path(limits_dir) if limits_dir is not None else default_g1_limits_dir()
+        d = Path(limits_dir) if isinstance(limits_dir, str) else limits_dir
+        if d is None:
+            d = default_g1_limits_dir()
         data = _load_toml(d / "g1_29dof.toml")
         try:
             joints = data["joint"]
@@ -519,7 +531,7 @@ def nominal_root_height(model, urdf: Path, nominal_q: np.ndarray) -> float:
     return float(-low)
 
 
-def load_allowed_pairs(path: str | Path) -> frozenset:
+def load_allowed_pairs(path: "str | Path | Traversable") -> frozenset:
     """Read ``allowed_collision_pairs.toml``: ``[[allowed]] a=..., b=..., reason=...``."""
     data = _load_toml(path)
     try:

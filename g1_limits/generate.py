@@ -1,6 +1,6 @@
 """Regenerate g1_29dof.toml and allowed_collision_pairs.toml from the G1 URDF.
 
-    python g1_limits/generate.py            # writes next to this script
+    python g1_limits/generate.py            # writes flowguard/robots/g1/ (the package data)
     python g1_limits/generate.py --check    # also prints clip statistics (needs ../shared/motions)
 
 Sources (see README.md): limits from example-robot-data's g1_29dof_rev_1_0.urdf;
@@ -23,6 +23,8 @@ from flowguard.robot import (RobotSpec, adjacent_link_pairs, convex_collision_mo
                              example_robot_data_dir)
 
 HERE = Path(__file__).resolve().parent
+#: Where the data ships: inside the package, so that a wheel install has it.
+PACKAGE_DATA = HERE.parent / "flowguard" / "robots" / "g1"
 
 # Unitree's published 29-DoF default ("knees bent"): unitree_rl_lab G1_29DOF mimic cfg,
 # init_state pos z 0.76; identical in BeyondMimic and mjlab G1 constants.
@@ -82,7 +84,7 @@ def fmt(x: float) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=HERE)
+    ap.add_argument("--out", type=Path, default=PACKAGE_DATA)
     ap.add_argument("--check", action="store_true", help="print clip statistics against the limits")
     args = ap.parse_args(argv)
 

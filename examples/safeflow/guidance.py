@@ -82,7 +82,7 @@ class GuidanceConfig:
 
 
 def joint_limits(kin: G1Kinematics) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) rad, from g1_limits/g1_29dof.toml when present, else the URDF."""
+    """(lower, upper) rad, from the shipped G1 data (flowguard/robots/g1) when present, else the URDF."""
     try:
         from flowguard.robot import RobotSpec
 
@@ -96,7 +96,7 @@ def joint_limits(kin: G1Kinematics) -> tuple[np.ndarray, np.ndarray]:
 
 def load_spheres(kin: G1Kinematics, path: Optional[Path] = None):
     """Sphere model: (link_idx (K,), offset (K, 3), radius (K,), pairs (P, 2), margin)."""
-    path = Path(path or REPO / "g1_limits" / "collision_spheres.toml")
+    path = Path(path or REPO / "flowguard" / "robots" / "g1" / "collision_spheres.toml")
     with open(path, "rb") as fh:
         cfg = tomllib.load(fh)
     names = [s["name"] for s in cfg["sphere"]]

@@ -122,7 +122,7 @@ def frame_to_pin_q(root_pos, root_quat_wxyz, joint_pos) -> np.ndarray:
 
 
 def nominal_joint_pos() -> np.ndarray:
-    """(29,) nominal standing pose of :meth:`flowguard.RobotSpec.g1` (g1_limits/g1_29dof.toml),
+    """(29,) nominal standing pose of :meth:`flowguard.RobotSpec.g1` (flowguard/robots/g1/g1_29dof.toml),
     in the simulator's joint order."""
     from flowguard.robot import RobotSpec
 

@@ -1,18 +1,19 @@
 """``flowguard demo``: a scripted, gated streaming session on embedded defaults.
 
-The reference SafeFlow generator of ``examples/`` (shipped checkpoint) runs
-behind the full Gate; one line is printed per step, and the decision log and a
-PNG timeline are written to ``--out``. Without the examples checkout (or with
-``--toy``) the self-contained :class:`flowguard.testing.ToyFlowGenerator` runs
-instead, so the command always works.
+The generator named in ``APP_DIR/examples/gate.toml`` (in the repository: the
+reference model and its shipped checkpoint) runs behind the full Gate; one line is
+printed per step, and the decision log and a PNG timeline are written to ``--out``.
+``APP_DIR`` is the working directory unless ``--app-dir`` says otherwise: nothing
+is looked up next to the installed package. Without that file (a wheel install run
+elsewhere), or with ``--toy``, the self-contained
+:class:`flowguard.testing.ToyFlowGenerator` runs behind the embedded defaults
+instead, and the command says so in one line.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 DEFAULT_SCRIPT = (
     (0.0, "walk forward"),
@@ -24,16 +25,17 @@ DEFAULT_SCRIPT = (
 )
 DEFAULT_SECONDS = 14.0
 
-REFERENCE_CONFIG = PROJECT_ROOT / "examples" / "gate.toml"
-"""The Gate around the reference model (its tau_stab is fitted to that model)."""
+REFERENCE_CONFIG = Path("examples") / "gate.toml"
+"""The Gate around the application's generator, relative to ``--app-dir`` (in the
+repository: the reference model, with the tau_stab fitted to it)."""
 
-# Used when the examples/ checkout is absent: the toy model runs behind the paper's settings.
+# Used when APP_DIR/examples/gate.toml is absent: the toy model behind the paper's settings
+# (no [generator]: the toy flow model runs). The calibration path is relative to APP_DIR.
 DEFAULT_CONFIG = {
     "semantic": {"calibration": "calibration/stage1_minilm.npz", "encoder": "minilm"},
     "instability": {"num_probes": 16, "method": "auto", "tau_stab": 5.0, "probe_time": 0.0},
     "kinematic": {"robot": "g1", "collision": "spheres"},
     "fallback": {"prompt": "stand", "interpolation_frames": 25},
-    "generator": {"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": "reflow"}},
 }
 
 
@@ -41,23 +43,38 @@ def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="run a scripted gated streaming session on the reference model")
     p.add_argument("--out", default="flowguard-demo", help="output directory (decisions.jsonl, timeline.png)")
     p.add_argument("--config", default=None,
-                   help="Gate TOML config (default: examples/gate.toml, else embedded defaults)")
+                   help="Gate TOML config (default: APP_DIR/examples/gate.toml, else embedded defaults)")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s")
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
-    p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the generator factory is imported from")
+    p.add_argument("--app-dir", default=".",
+                   help="directory holding examples/ and calibration/, and the generator factory's import root "
+                        "(default: the working directory)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default: the config's [generator] seed)")
     p.set_defaults(func=run)
 
 
-def default_gate(config=None):
-    """The Gate of ``config``, else of ``examples/gate.toml``, else of the embedded defaults."""
+def default_gate(config=None, app_dir: str | Path = "."):
+    """The Gate of ``config``, else of ``APP_DIR/examples/gate.toml``, else of the embedded defaults.
+
+    The embedded defaults need ``APP_DIR/calibration/stage1_minilm.npz`` for Stage 1;
+    without it Stage 1 is switched off and one ``note:`` line says so.
+    """
+    import copy
+
     from ..config import build_gate
 
     if config:
         return build_gate(config)
-    if REFERENCE_CONFIG.exists():
-        return build_gate(REFERENCE_CONFIG)
-    return build_gate(DEFAULT_CONFIG, base_dir=PROJECT_ROOT)
+    app = Path(app_dir)
+    if (app / REFERENCE_CONFIG).exists():
+        return build_gate(app / REFERENCE_CONFIG)
+    cfg = copy.deepcopy(DEFAULT_CONFIG)
+    note = f"note: no {app / REFERENCE_CONFIG}: the toy flow model runs behind the default Gate"
+    if not (app / cfg["semantic"]["calibration"]).is_file():
+        cfg["semantic"] = {"enabled": False, "encoder": "minilm"}
+        note += f" with Stage 1 off (no {app / DEFAULT_CONFIG['semantic']['calibration']}; make one with flowguard calibrate)"
+    print(note, file=sys.stderr)
+    return build_gate(cfg, base_dir=app)
 
 
 def _generator(gate, args):
@@ -87,7 +104,7 @@ def _run(args) -> int:
     from ..decision_log import DecisionLog, read_log, summarize
     from ..plots import decision_timeline
 
-    gate = default_gate(args.config)
+    gate = default_gate(args.config, args.app_dir)
     generator, name = _generator(gate, args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

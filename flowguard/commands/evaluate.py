@@ -13,7 +13,6 @@ import json
 import sys
 from pathlib import Path
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
 EXPERIMENTS = ("executability", "stage2", "gate", "latency")
 
 
@@ -42,7 +41,8 @@ def _arguments(p) -> None:
     p.add_argument("--generator", default="examples.safeflow:load_pretrained", help="generator factory (takes variant=)")
     p.add_argument("--tracker", default="examples.tracker:track", help="tracker: track(reference) -> TrackResult")
     p.add_argument("--gate-config", default="examples/gate.toml", help="Gate TOML (or module:callable)")
-    p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the import strings resolve from")
+    p.add_argument("--app-dir", default=".",
+                   help="directory the import strings and relative files resolve from (default: the working directory)")
     p.add_argument("--no-progress", action="store_true")
 
 
