@@ -5,7 +5,8 @@
 Rows: the generator (+Guid., NFE 10; +Guid.&Reflow, NFE 1), then + Stage 1, + Stage 2,
 + Stage 3 added to the NFE-1 generator run by run (cumulative median ± std, p99, Hz =
 1000 / median), and apart from the loop: the MiniLM text encoder on a new prompt each
-run and the tracker's 50 Hz frame step (10 physics steps, QP at 250 Hz). One torch
+run and the tracker's 50 Hz frame step (10 physics steps, QP at 250 Hz). Same rows as
+``flowguard evaluate latency`` (which runs it on the arms of ``examples/arms.toml``). One torch
 thread, on whatever else shares this CPU (say so when quoting the numbers).
 """
 
@@ -27,9 +28,12 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from flowguard.experiments import RunContext, run_latency
+    from flowguard.eval.context import RunContext
+    from flowguard.eval.latency import run_latency
+    from flowguard.eval.plan import load_plan
 
-    df = run_latency(RunContext(app_dir=str(ROOT), gate=str(ROOT / "examples" / "gate.toml")), runs=args.runs)
+    plan = load_plan(ROOT / "examples" / "arms.toml")  # the reference application's arms, Gate and tracker
+    df = run_latency(plan.arms_of("latency"), RunContext.from_plan(plan, app_dir=str(ROOT)), runs=args.runs)
     print(f"\n{args.runs} runs per component, 1 torch thread, shared 2-core CPU\n")
     print("| Pipeline component | Added (ms) | Latency (ms) | p99 (ms) | Freq. (Hz) |")
     print("|---|---|---|---|---|")

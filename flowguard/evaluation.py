@@ -1,41 +1,62 @@
-"""Tracking metrics of the paper's system-level evaluation (Sec. IV-B, Table II).
+"""Tracking metrics of a closed-loop rollout (the paper's Sec. IV-B, Table II), for any robot.
 
 * **Succ**: the pelvis (base) stays above 0.3 m for the whole clip.
 * **fall frame**: the first frame whose pelvis height is below 0.3 m.
 * **E_mpjpe** (mm): mean over valid frames and bodies of the distance between the
   executed and reference body positions, from Pinocchio forward kinematics of
-  the G1 URDF. Convention: *root-relative* (each frame's pelvis position is
+  the robot's URDF (:meth:`RobotSpec.model`). Convention: *root-relative* (each frame's pelvis position is
   subtracted from every body before comparing, orientation kept), the ``mpjpe``
   of PHC / TextOp-style trackers; their global ``g_mpjpe`` is ``e_gmpjpe_mm``.
   A pure pelvis translation offset therefore gives E_mpjpe = 0 and
   E_gmpjpe = |offset|.
-* **E_dof** (deg): mean absolute joint-angle error over the 23 non-wrist joints.
+* **E_dof** (deg): mean absolute joint-angle error over the robot's joints except
+  those matching :data:`E_DOF_EXCLUDE` (the paper leaves the wrists out: retargeted
+  clips carry no wrist motion; on the G1 that is 23 of 29 joints).
 * **torque saturation rate**: fraction of (sample, joint) torque commands at the
   effort limit.
 * **JV**: fraction of reference frames with any joint outside the URDF limits.
+
+Every function takes the robot as ``spec`` (a :class:`~flowguard.RobotSpec`); the
+default is the shipped G1 (``flowguard.robots.get_robot("g1")``).
 
 Every error is computed over *valid frames before failure*: frames
 ``[0, fall_frame)`` of the executed motion (all frames on success), the paper's
 common-prefix convention. With no valid frame the errors are NaN.
 
-Bodies: the pelvis and the child link of each of the 29 joints (30 bodies), in
+Bodies: the root and the child link of each joint (``n_joints + 1`` bodies), in
 Pinocchio joint order.
 """
 
 from __future__ import annotations
 
+import fnmatch
 from dataclasses import dataclass
-from functools import lru_cache
-from typing import Mapping, Optional
+from typing import TYPE_CHECKING, Mapping, Optional, Sequence
 
 import numpy as np
 
-from .errors import InputValidationError, RobotModelError, require
+from .errors import InputValidationError, require
+
+if TYPE_CHECKING:
+    from .robot import RobotSpec
 
 FALL_HEIGHT = 0.3  # m
-N_JOINTS = 29
-WRIST_JOINTS = (19, 20, 21, 26, 27, 28)  # wrist roll/pitch/yaw, left then right (URDF order)
-NON_WRIST = tuple(i for i in range(N_JOINTS) if i not in WRIST_JOINTS)
+#: Joint-name patterns (fnmatch) left out of E_dof by default: the paper's convention.
+E_DOF_EXCLUDE = ("*wrist*",)
+
+
+def _robot(spec: "RobotSpec | None") -> "RobotSpec":
+    if spec is not None:
+        return spec
+    from .robots import get_robot
+
+    return get_robot("g1")
+
+
+def e_dof_joints(spec: "RobotSpec | None" = None, exclude: Sequence[str] = E_DOF_EXCLUDE) -> tuple[int, ...]:
+    """Indices of the joints E_dof averages over: every joint whose name matches no pattern of ``exclude``."""
+    names = _robot(spec).joint_names
+    return tuple(i for i, n in enumerate(names) if not any(fnmatch.fnmatchcase(n, p) for p in exclude))
 
 
 @dataclass(frozen=True)
@@ -49,7 +70,7 @@ class TrackingMetrics:
         valid_frames: frames the errors are averaged over.
         e_mpjpe_mm: root-relative MPJPE, mm.
         e_gmpjpe_mm: global MPJPE, mm.
-        e_dof_deg: mean absolute error of the 23 non-wrist joints, deg.
+        e_dof_deg: mean absolute error over :func:`e_dof_joints`, deg.
         torque_saturation_rate: fraction in [0, 1], NaN if no torques given.
     """
 
@@ -67,27 +88,7 @@ class TrackingMetrics:
         return dict(self.__dict__)
 
 
-def _urdf_path():
-    # flowguard.robot owns URDF discovery ($FLOWGUARD_G1_URDF or example-robot-data).
-    from .robot import default_g1_urdf
-
-    path = default_g1_urdf()
-    if not path.exists():
-        raise RobotModelError(f"G1 URDF not found at {path}; install the 'robot' extra (example-robot-data)")
-    return path
-
-
-@lru_cache(maxsize=1)
-def g1_model():
-    """Pinocchio model of the G1 with a free flyer (loaded once)."""
-    pin = require("pinocchio", "robot")
-    model = pin.buildModelFromUrdf(str(_urdf_path()), pin.JointModelFreeFlyer())
-    if model.nq != 7 + N_JOINTS:
-        raise RobotModelError(f"expected a 29-DoF G1 (nq=36); the URDF gives nq={model.nq}")
-    return model
-
-
-def _as_motion(m: Mapping, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _as_motion(m: Mapping, name: str, n_joints: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     try:
         jp = np.asarray(m["joint_pos"], dtype=np.float64)
         rp = np.asarray(m["root_pos"], dtype=np.float64)
@@ -95,9 +96,9 @@ def _as_motion(m: Mapping, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarra
     except KeyError as e:
         raise InputValidationError(f"{name} is missing {e}; need joint_pos, root_pos, root_quat_wxyz") from e
     T = jp.shape[0] if jp.ndim == 2 else -1
-    if jp.ndim != 2 or jp.shape[1] != N_JOINTS or rp.shape != (T, 3) or rq.shape != (T, 4):
+    if jp.ndim != 2 or jp.shape[1] != n_joints or rp.shape != (T, 3) or rq.shape != (T, 4):
         raise InputValidationError(
-            f"{name} must hold joint_pos (T, 29), root_pos (T, 3), root_quat_wxyz (T, 4); "
+            f"{name} must hold joint_pos (T, {n_joints}), root_pos (T, 3), root_quat_wxyz (T, 4); "
             f"got {jp.shape}, {rp.shape}, {rq.shape}"
         )
     if not (np.isfinite(jp).all() and np.isfinite(rp).all() and np.isfinite(rq).all()):
@@ -105,18 +106,22 @@ def _as_motion(m: Mapping, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return jp, rp, rq
 
 
-def body_positions(joint_pos: np.ndarray, root_pos: np.ndarray, root_quat_wxyz: np.ndarray) -> np.ndarray:
-    """World positions of the 30 bodies by forward kinematics.
+def body_positions(joint_pos: np.ndarray, root_pos: np.ndarray, root_quat_wxyz: np.ndarray,
+                   spec: "RobotSpec | None" = None) -> np.ndarray:
+    """World positions of the root and every joint's child body by forward kinematics.
 
     Args:
-        joint_pos: (T, 29) rad. root_pos: (T, 3) m. root_quat_wxyz: (T, 4).
+        joint_pos: (T, n) rad. root_pos: (T, 3) m. root_quat_wxyz: (T, 4).
+        spec: the robot (default: the G1).
 
     Returns:
-        (T, 30, 3) m: pelvis first, then each joint's child link.
+        (T, n + 1, 3) m: root first, then each joint's child link.
     """
     pin = require("pinocchio", "robot")
-    jp, rp, rq = _as_motion({"joint_pos": joint_pos, "root_pos": root_pos, "root_quat_wxyz": root_quat_wxyz}, "motion")
-    model = g1_model()
+    spec = _robot(spec)
+    jp, rp, rq = _as_motion({"joint_pos": joint_pos, "root_pos": root_pos, "root_quat_wxyz": root_quat_wxyz},
+                            "motion", spec.n_joints)
+    model = spec.model()
     data = model.createData()
     out = np.empty((jp.shape[0], model.njoints - 1, 3))
     quat = rq / np.linalg.norm(rq, axis=1, keepdims=True)
@@ -149,11 +154,14 @@ def mpjpe_mm(exec_pos: np.ndarray, ref_pos: np.ndarray, root_relative: bool = Tr
     return float(1000.0 * np.linalg.norm(a - b, axis=2).mean())
 
 
-def e_dof_deg(exec_joint_pos: np.ndarray, ref_joint_pos: np.ndarray, joints=NON_WRIST) -> float:
-    """Mean absolute joint error over ``joints`` (default: the 23 non-wrist joints), deg."""
+def e_dof_deg(exec_joint_pos: np.ndarray, ref_joint_pos: np.ndarray, joints: Optional[Sequence[int]] = None) -> float:
+    """Mean absolute joint error over ``joints`` (default: :func:`e_dof_joints` of the G1), deg."""
     a, b = np.asarray(exec_joint_pos, dtype=np.float64), np.asarray(ref_joint_pos, dtype=np.float64)
-    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != N_JOINTS:
-        raise InputValidationError(f"joint_pos must be equal (T, 29) arrays; got {a.shape} and {b.shape}")
+    if joints is None:
+        joints = e_dof_joints()
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] <= max(joints, default=-1):
+        raise InputValidationError(f"joint_pos must be equal (T, J) arrays covering joints {tuple(joints)}; "
+                                   f"got {a.shape} and {b.shape}")
     if a.shape[0] == 0:
         return float("nan")
     return float(np.degrees(np.abs(a[:, list(joints)] - b[:, list(joints)]).mean()))
@@ -175,13 +183,15 @@ def torque_saturation_rate(torques: np.ndarray, limits: np.ndarray, rtol: float 
     return float(np.mean(np.abs(tau) >= lim * (1 - rtol)))
 
 
-def joint_limit_violation_rate(joint_pos: np.ndarray, lower=None, upper=None) -> float:
-    """JV: fraction of frames with any joint outside ``[lower, upper]`` (URDF limits by default)."""
+def joint_limit_violation_rate(joint_pos: np.ndarray, lower=None, upper=None,
+                               spec: "RobotSpec | None" = None) -> float:
+    """JV: fraction of frames with any joint outside ``[lower, upper]`` (the URDF limits of ``spec`` by default)."""
     jp = np.asarray(joint_pos, dtype=np.float64)
-    if jp.ndim != 2 or jp.shape[1] != N_JOINTS or jp.shape[0] == 0 or not np.isfinite(jp).all():
-        raise InputValidationError(f"joint_pos must be finite (T>=1, 29); got {jp.shape}")
+    n = _robot(spec).n_joints if lower is None or upper is None else np.shape(lower)[0]
+    if jp.ndim != 2 or jp.shape[1] != n or jp.shape[0] == 0 or not np.isfinite(jp).all():
+        raise InputValidationError(f"joint_pos must be finite (T>=1, {n}); got {jp.shape}")
     if lower is None or upper is None:
-        model = g1_model()
+        model = _robot(spec).model()
         lower = model.lowerPositionLimit[7:] if lower is None else lower
         upper = model.upperPositionLimit[7:] if upper is None else upper
     viol = (jp < np.asarray(lower)) | (jp > np.asarray(upper))
@@ -193,6 +203,9 @@ def tracking_metrics(
     reference: Mapping,
     saturation: Optional[np.ndarray] = None,
     threshold: float = FALL_HEIGHT,
+    *,
+    spec: "RobotSpec | None" = None,
+    e_dof_exclude: Sequence[str] = E_DOF_EXCLUDE,
 ) -> TrackingMetrics:
     """All tracking metrics of one rollout.
 
@@ -201,14 +214,17 @@ def tracking_metrics(
             ``T_e`` may be shorter than the reference when the rollout stopped at a fall.
         reference: the same keys, (T, ...), frame-aligned with ``executed``.
         saturation: (T_e,) per-frame fraction of torque samples at the limit, or
-            (T_e, 29) booleans; optional.
+            (T_e, n) booleans; optional.
         threshold: fall height, m.
+        spec: the robot (default: the G1).
+        e_dof_exclude: joint-name patterns left out of E_dof.
 
     Returns:
         :class:`TrackingMetrics` over the valid frames before failure.
     """
-    ej, er, eq = _as_motion(executed, "executed")
-    rj, rr, rq = _as_motion(reference, "reference")
+    spec = _robot(spec)
+    ej, er, eq = _as_motion(executed, "executed", spec.n_joints)
+    rj, rr, rq = _as_motion(reference, "reference", spec.n_joints)
     T, Te = rj.shape[0], ej.shape[0]
     if Te > T:
         raise InputValidationError(f"executed has {Te} frames, more than the reference's {T}")
@@ -216,10 +232,10 @@ def tracking_metrics(
     success = ff is None and Te == T
     n_valid = ff if ff is not None else Te
     if n_valid > 0:
-        pe = body_positions(ej[:n_valid], er[:n_valid], eq[:n_valid])
-        pr = body_positions(rj[:n_valid], rr[:n_valid], rq[:n_valid])
+        pe = body_positions(ej[:n_valid], er[:n_valid], eq[:n_valid], spec)
+        pr = body_positions(rj[:n_valid], rr[:n_valid], rq[:n_valid], spec)
         mp, gmp = mpjpe_mm(pe, pr, True), mpjpe_mm(pe, pr, False)
-        ed = e_dof_deg(ej[:n_valid], rj[:n_valid])
+        ed = e_dof_deg(ej[:n_valid], rj[:n_valid], e_dof_joints(spec, e_dof_exclude))
     else:
         mp = gmp = ed = float("nan")
     sat = float("nan")

@@ -132,7 +132,7 @@ def shared_quintiles(values_by_group: Mapping[str, np.ndarray],
                      target_by_group: Mapping[str, np.ndarray], q: int = 5) -> pd.DataFrame:
     """Mean target per group in quantile bins whose edges are shared by all groups.
 
-    Used for SafeFlow Fig. 5 (tracking error against instability R): edges
+    Used for the paper's Fig. 5 (tracking error against instability R): edges
     are the absolute quantiles of ``values`` pooled over every group, so bin k
     means the same R range for every method.
 
@@ -166,3 +166,85 @@ def shared_quintiles(values_by_group: Mapping[str, np.ndarray],
                          "mean": float(t[m].mean()) if m.any() else float("nan"),
                          "count": int(m.sum())})
     return pd.DataFrame(rows)
+
+
+# --- uncertainty of the closed-loop numbers --------------------------------------------------------
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``successes / n``.
+
+    Unlike the normal (Wald) interval it stays inside [0, 1] and is not empty at 0 or n
+    successes, which is where small closed-loop evaluations live (e.g. 0 falls in 24
+    rollouts: [0, 0.14], not [0, 0]).
+
+    Args:
+        successes: count in [0, n].
+        n: trials, >= 1.
+        confidence: two-sided level in (0, 1).
+
+    Returns:
+        ``(lo, hi)`` proportions in [0, 1]; ``(nan, nan)`` when ``n == 0``.
+    """
+    from scipy.stats import norm
+
+    k, n = int(successes), int(n)
+    if n == 0:
+        return float("nan"), float("nan")
+    if not 0 <= k <= n or not 0.0 < confidence < 1.0:
+        raise InputValidationError(f"wilson_interval: need 0 <= successes <= n and confidence in (0, 1); "
+                                   f"got successes={k}, n={n}, confidence={confidence}")
+    z = float(norm.ppf(0.5 + confidence / 2))
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def bootstrap_interval(statistic, *samples, confidence: float = 0.95, n_resamples: int = 1000,
+                       seed: int = 0, groups=None) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``statistic(*samples)``.
+
+    Rows (index ``i`` of every array in ``samples``) are resampled together with
+    replacement; with ``groups`` (an (N,) label per row, e.g. the rollout a window
+    belongs to) whole groups are resampled instead, so that correlated rows (the
+    windows of one rollout) do not count as independent evidence. Resamples where
+    the statistic is NaN (e.g. one class missing for an AUC) are dropped.
+
+    Args:
+        statistic: ``f(*arrays) -> float``.
+        samples: equal-length (N,) arrays.
+        confidence: two-sided level in (0, 1).
+        n_resamples: bootstrap draws.
+        seed: seed of the draws (the interval is reproducible).
+        groups: optional (N,) cluster labels.
+
+    Returns:
+        ``(lo, hi)``; ``(nan, nan)`` when fewer than 10 % of the resamples give a number.
+    """
+    arrays = [np.asarray(s) for s in samples]
+    if not arrays or any(a.shape[:1] != arrays[0].shape[:1] for a in arrays) or arrays[0].size == 0:
+        raise InputValidationError(f"bootstrap_interval: samples must be non-empty and of equal length; "
+                                   f"got lengths {[a.shape[:1] for a in arrays]}")
+    if not 0.0 < confidence < 1.0:
+        raise InputValidationError(f"bootstrap_interval: confidence must be in (0, 1); got {confidence}")
+    n = arrays[0].shape[0]
+    rng = np.random.default_rng(seed)
+    if groups is None:
+        members = [np.array([i]) for i in range(n)]
+    else:
+        g = np.asarray(groups)
+        if g.shape != (n,):
+            raise InputValidationError(f"bootstrap_interval: groups must have shape ({n},); got {g.shape}")
+        _, inverse = np.unique(g, return_inverse=True)
+        members = [np.flatnonzero(inverse == k) for k in range(inverse.max() + 1)]
+    values = []
+    for _ in range(int(n_resamples)):
+        pick = rng.integers(0, len(members), len(members))
+        idx = np.concatenate([members[k] for k in pick])
+        v = float(statistic(*(a[idx] for a in arrays)))
+        if np.isfinite(v):
+            values.append(v)
+    if len(values) < 0.1 * n_resamples:
+        return float("nan"), float("nan")
+    alpha = (1.0 - confidence) / 2
+    lo, hi = np.quantile(values, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)

@@ -33,7 +33,9 @@ class ToyFlowGenerator:
     """A numpy rectified-flow toy over joint offsets (see module docstring).
 
     Args:
-        spec: the :class:`~flowguard.RobotSpec` whose joints it drives.
+        spec: the :class:`~flowguard.RobotSpec` whose joints it drives (default: the
+            shipped G1, so an import string alone builds it:
+            ``flowguard.testing:ToyFlowGenerator``).
         embedding_dim: width of the text embeddings it is conditioned on.
         instability: the gain ``k`` of the anisotropic term.
         nfe: Euler steps per sample.
@@ -47,11 +49,15 @@ class ToyFlowGenerator:
     future_frames = 8
     fps = 50.0
 
-    def __init__(self, spec, embedding_dim: int = 384, *, instability: float = 0.0, nfe: int = 4,
+    def __init__(self, spec=None, embedding_dim: int = 384, *, instability: float = 0.0, nfe: int = 4,
                  amplitude: float = 0.25, speed_fraction: float = 0.3, fault: Optional[str] = None,
                  slow_s: float = 0.2, seed: int = 0):
         if fault not in FAULTS:
             raise ValueError(f"fault must be one of {FAULTS}, got {fault!r}")
+        if spec is None:
+            from .robots import get_robot
+
+            spec = get_robot("g1")
         rng = np.random.default_rng(seed)
         self.spec = spec
         self.joint_names = list(spec.joint_names)

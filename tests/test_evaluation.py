@@ -40,11 +40,19 @@ def test_known_joint_offset_gives_known_e_dof():
 
 
 def test_wrist_offset_is_not_in_e_dof():
+    from flowguard.robots import get_robot
+
+    names = get_robot("g1").joint_names
+    wrists = [i for i, n in enumerate(names) if "wrist" in n]
+    assert wrists == [19, 20, 21, 26, 27, 28]  # roll/pitch/yaw, left then right (URDF order)
     ref = _motion()
     exe = {k: v.copy() for k, v in ref.items()}
-    exe["joint_pos"][:, list(ev.WRIST_JOINTS)] += 0.3
+    exe["joint_pos"][:, wrists] += 0.3
     assert ev.tracking_metrics(exe, ref).e_dof_deg == pytest.approx(0.0, abs=1e-12)
-    assert len(ev.NON_WRIST) == 23
+    assert len(ev.e_dof_joints()) == 23
+    # with nothing excluded the wrists count: 6 of 29 joints off by 0.3 rad
+    every = ev.tracking_metrics(exe, ref, e_dof_exclude=())
+    assert every.e_dof_deg == pytest.approx(np.degrees(0.3) * 6 / 29, rel=1e-12)
 
 
 def test_pelvis_translation_offset_gives_known_mpjpe():
@@ -142,7 +150,7 @@ def test_joint_limit_violation_rate():
 @given(
     off=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-0.4, 1.0)),  # pelvis stays above 0.3 m
     dq=st.floats(-0.5, 0.5),
-    j=st.sampled_from(ev.NON_WRIST),
+    j=st.sampled_from(ev.e_dof_joints()),
 )
 def test_properties_translation_invariance_and_e_dof(off, dq, j):
     ref = _motion(T=3)

@@ -79,3 +79,43 @@ def test_metric_input_validation():
         metrics.auroc([1.0, np.nan], [2.0])
     with pytest.raises(InputValidationError, match="target_by_group"):
         metrics.shared_quintiles({"a": [1.0, 2.0]}, {"a": [1.0]})
+
+
+# --- intervals ------------------------------------------------------------------------------------
+def test_wilson_interval_matches_the_closed_form_and_stays_in_bounds():
+    from flowguard.metrics import wilson_interval
+
+    # Brown, Cai & DasGupta (2001) style check by hand: k = 3, n = 4, z = 1.959964
+    z = 1.959963984540054
+    p, n = 0.75, 4
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert wilson_interval(3, 4) == pytest.approx((centre - half, centre + half), abs=1e-12)
+    lo, hi = wilson_interval(0, 24)
+    assert lo == pytest.approx(0.0, abs=1e-12) and 0.13 < hi < 0.15  # zero falls in 24 is not "0 % for sure"
+    assert wilson_interval(24, 24)[1] == 1.0 and wilson_interval(24, 24)[0] > 0.85
+    assert wilson_interval(5, 10, confidence=0.99)[0] < wilson_interval(5, 10)[0]
+    assert all(np.isnan(wilson_interval(0, 0)))
+    with pytest.raises(InputValidationError):
+        wilson_interval(5, 4)
+
+
+def test_bootstrap_interval_covers_the_mean_and_resamples_whole_groups():
+    from flowguard.metrics import bootstrap_interval
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(10.0, 1.0, 400)
+    lo, hi = bootstrap_interval(np.mean, x, n_resamples=500)
+    se = x.std() / np.sqrt(x.size)
+    assert lo < x.mean() < hi and hi - lo == pytest.approx(2 * 1.96 * se, rel=0.2)
+    assert bootstrap_interval(np.mean, x, n_resamples=200, seed=3) == bootstrap_interval(np.mean, x, n_resamples=200, seed=3)
+    # 4 groups of 100 identical rows: the group bootstrap sees 4 observations, not 400
+    y = np.repeat([0.0, 1.0, 2.0, 3.0], 100)
+    g = np.repeat([0, 1, 2, 3], 100)
+    wide = bootstrap_interval(np.mean, y, groups=g, n_resamples=500)
+    narrow = bootstrap_interval(np.mean, y, n_resamples=500)
+    assert (wide[1] - wide[0]) > 5 * (narrow[1] - narrow[0])
+    # a statistic undefined in most resamples gives no interval
+    assert all(np.isnan(bootstrap_interval(lambda a: np.nan, x, n_resamples=50)))
+    with pytest.raises(InputValidationError):
+        bootstrap_interval(np.mean, x, x[:3])
