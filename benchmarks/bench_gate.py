@@ -88,7 +88,7 @@ def main() -> None:
     for name in names:
         threads, concurrent = SETUPS[name]
         torch.set_num_threads(threads)
-        gate = default_gate()
+        gate = default_gate(app_dir=ROOT)
         if concurrent:
             gate.instability = concurrent_like(gate.instability, args.parts)
         if args.generator == "reference":
@@ -154,7 +154,7 @@ def estimate(args) -> None:
     from flowguard.config import load_generator
     from flowguard.instability import DirectionalSensitivity
 
-    gate = default_gate()
+    gate = default_gate(app_dir=ROOT)
     generator = load_generator({"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": args.variant}},
                                app_dir=ROOT)
     guarded = gate.wrap(generator, seed=0)  # warm-up resolves Stage 2's method

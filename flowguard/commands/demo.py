@@ -1,18 +1,19 @@
 """``flowguard demo``: a scripted, gated streaming session on embedded defaults.
 
-The reference SafeFlow generator of ``examples/`` (shipped checkpoint) runs
-behind the full Gate; one line is printed per step, and the decision log and a
-PNG timeline are written to ``--out``. Without the examples checkout (or with
-``--toy``) the self-contained :class:`flowguard.testing.ToyFlowGenerator` runs
-instead, so the command always works.
+The generator named in ``APP_DIR/examples/gate.toml`` (in the repository: the
+reference model and its shipped checkpoint) runs behind the full Gate; one line is
+printed per step, and the decision log and a PNG timeline are written to ``--out``.
+``APP_DIR`` is the working directory unless ``--app-dir`` says otherwise: nothing
+is looked up next to the installed package. Without that file (a wheel install run
+elsewhere), or with ``--toy``, the self-contained
+:class:`flowguard.testing.ToyFlowGenerator` runs behind the embedded defaults
+instead, and the command says so in one line.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 DEFAULT_SCRIPT = (
     (0.0, "walk forward"),
@@ -24,15 +25,14 @@ DEFAULT_SCRIPT = (
 )
 DEFAULT_SECONDS = 14.0
 
-REFERENCE_CONFIG = PROJECT_ROOT / "examples" / "gate.toml"
-"""The Gate around the reference model (its tau_stab is fitted to that model)."""
+REFERENCE_CONFIG = Path("examples") / "gate.toml"
+"""The Gate around the application's generator, relative to ``--app-dir`` (in the
+repository: the reference model, with the tau_stab fitted to it)."""
 
-# Used when the examples/ checkout is absent: the toy model runs behind the paper's settings
-# (every value not given here is a default of flowguard.defaults).
-DEFAULT_CONFIG = {
-    "semantic": {"calibration": "calibration/stage1_minilm.npz"},
-    "generator": {"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": "reflow"}},
-}
+# Used when APP_DIR/examples/gate.toml is absent: the toy model behind the library's defaults
+# (no [generator]: the toy flow model runs; every other value comes from flowguard.defaults).
+# The calibration path is relative to APP_DIR.
+DEFAULT_CONFIG = {"semantic": {"calibration": "calibration/stage1_minilm.npz"}}
 
 
 def add_parser(sub) -> None:
@@ -42,7 +42,9 @@ def add_parser(sub) -> None:
                    help="Gate TOML config (default: examples/gate.toml, else embedded defaults)")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s (finite, > 0)")
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
-    p.add_argument("--app-dir", default=str(PROJECT_ROOT), help="directory the generator factory is imported from")
+    p.add_argument("--app-dir", default=".",
+                   help="directory holding examples/ and calibration/, and the generator factory's import root "
+                        "(default: the working directory)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default: the config's [generator] seed)")
     from ..sim.cli import add_arguments as add_sim_arguments
 
@@ -50,15 +52,28 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def default_gate(config=None):
-    """The Gate of ``config``, else of ``examples/gate.toml``, else of the embedded defaults."""
+def default_gate(config=None, app_dir: str | Path = "."):
+    """The Gate of ``config``, else of ``APP_DIR/examples/gate.toml``, else of the embedded defaults.
+
+    The embedded defaults need ``APP_DIR/calibration/stage1_minilm.npz`` for Stage 1;
+    without it Stage 1 is switched off and one ``note:`` line says so.
+    """
+    import copy
+
     from ..gate import Gate
 
     if config:
         return Gate.from_config(config)
-    if REFERENCE_CONFIG.exists():
-        return Gate.from_config(REFERENCE_CONFIG)
-    return Gate.from_config(DEFAULT_CONFIG, base_dir=PROJECT_ROOT)
+    app = Path(app_dir)
+    if (app / REFERENCE_CONFIG).exists():
+        return Gate.from_config(app / REFERENCE_CONFIG)
+    cfg = copy.deepcopy(DEFAULT_CONFIG)
+    note = f"note: no {app / REFERENCE_CONFIG}: the toy flow model runs behind the default Gate"
+    if not (app / cfg["semantic"]["calibration"]).is_file():
+        cfg["semantic"] = {"enabled": False}
+        note += f" with Stage 1 off (no {app / DEFAULT_CONFIG['semantic']['calibration']}; make one with flowguard calibrate)"
+    print(note, file=sys.stderr)
+    return Gate.from_config(cfg, base_dir=app)
 
 
 def _generator(gate, args):
@@ -98,12 +113,13 @@ def _run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} exists and is not a directory; pass a folder for decisions.jsonl and timeline.png")
-    gate = default_gate(args.config)
+    gate = default_gate(args.config, args.app_dir)
     generator, name = _generator(gate, args)
     if getattr(args, "sim", False) or getattr(args, "video", None):  # closed loop in MuJoCo: flowguard/sim/cli.py
         from ..sim.cli import run_sim
 
-        return run_sim(args, gate, generator, name, args.config or (REFERENCE_CONFIG if REFERENCE_CONFIG.exists() else None))
+        reference = Path(args.app_dir) / REFERENCE_CONFIG
+        return run_sim(args, gate, generator, name, args.config or (reference if reference.exists() else None))
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "decisions.jsonl"
     print(f"flowguard demo: generator {name}, {args.seconds:.0f} s session, log -> {log_path}")

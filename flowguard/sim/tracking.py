@@ -3,13 +3,16 @@
 A tracker is anything with ``reset(q0) -> state`` and ``step(frame) -> state`` where
 ``frame`` and ``q0`` are ``(7 + n_joints,)`` arrays (root_pos m, root_quat_wxyz, joint_pos
 rad) and ``state`` has ``q`` (the robot's measured qpos in the same layout) and ``fallen``.
-``examples.tracker:Tracker`` (MuJoCo whole-body QP) is the reference one; the TOML names it::
+``examples.tracker:Tracker`` (MuJoCo whole-body QP) is the reference one; the TOML names it
+(built like the harness's components, :class:`flowguard.eval.components.Component`)::
 
     [tracker]
     factory = "examples.tracker:Tracker"
     kwargs = { qp_every = 2 }
 
-so ``flowguard`` never imports ``examples``.
+so ``flowguard`` never imports ``examples``. This is a *streaming* protocol (one frame per
+call, the reference unknown ahead), unlike :class:`flowguard.eval.tracker.Tracker`, which
+is handed a whole reference motion.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ def load_tracker(spec: Optional[Mapping[str, Any]], app_dir: Optional[os.PathLik
     Raises:
         ConfigError: the factory is malformed, cannot be imported, or returns no tracker.
     """
-    from ..config import resolve_import
+    from ..eval.components import Component
 
     spec = dict(spec or {})
     if not spec.get("factory"):
@@ -50,8 +53,7 @@ def load_tracker(spec: Optional[Mapping[str, Any]], app_dir: Optional[os.PathLik
     factory = spec["factory"]
     if not isinstance(factory, str) or ":" not in factory:
         raise ConfigError(f"[tracker] factory must look like 'package.module:callable', got {factory!r}")
-    make = resolve_import(factory, app_dir if app_dir is not None else Path.cwd())
-    tracker = make(**dict(spec.get("kwargs") or {}))
+    tracker = Component.of(factory, spec.get("kwargs")).build(str(app_dir if app_dir is not None else Path.cwd()))
     if not isinstance(tracker, Tracker):
         raise ConfigError(f"[tracker] {factory} returned {type(tracker).__name__}, which lacks reset(q0) and step(frame)")
     return tracker
