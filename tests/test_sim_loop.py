@@ -232,5 +232,8 @@ def test_demo_sim_cli_end_to_end(tmp_path, capsys):
     # Misses depend on wall time (a busy machine can stall a Gate step): they must add up, not be 0.
     assert data["success"] and data["deadline_misses"] == sum(e["ticks"] for e in data["miss_episodes"])
     assert data["ticks"] == 350 and data["margin_ms"]["budget"] == 20.0
-    assert data["decisions"]["rejected_by_stage"].get("semantic", 0) >= 1  # "double backflip" at 6 s
+    # "double backflip" (at 6 s) was rejected by Stage 1: played, or discarded after a miss's resync.
+    records = read_log(out / "decisions.jsonl")
+    assert any(r["prompt"] == "double backflip" and r["stage"] == "semantic" for r in records)
+    assert all(r["accepted"] or r["stage"] for r in records)
     assert time.perf_counter() - t0 < 60

@@ -104,7 +104,7 @@ class ControlLoop:
         stop_on_fall: end the session at the first fall.
     """
 
-    def __init__(self, producer: GateProducer, tracker, hold, *, seconds: float, wait_s: float = 2.0,
+    def __init__(self, producer: GateProducer, tracker, hold, *, seconds: float, wait_s: float = 10.0,
                  stop_on_fall: bool = True):
         self.producer = producer
         self.tracker = tracker

@@ -20,7 +20,7 @@ def simulate(
     capacity: int = 2,
     hold: Optional[DecelerationHold] = None,
     on_decision: Optional[Callable[[PlannedSegment], None]] = None,
-    wait_s: float = 2.0,
+    wait_s: float = 10.0,
 ) -> SimResult:
     """Run ``script`` through ``guarded`` (a GuardedGenerator) into ``tracker`` for ``seconds``.
 
