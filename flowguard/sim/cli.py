@@ -62,7 +62,7 @@ def run_sim(args, gate, generator, name: str, config) -> int:
     clock = "wall clock" if args.realtime else "simulated time"
     print(f"flowguard demo --sim: generator {name}, tracker {spec['factory']}, {args.seconds:.0f} s at "
           f"{generator.fps:.0f} Hz on {clock}, buffer {args.buffer} segments -> {out}")
-    print("step   time  prompt                         decision stage       scores                      latency")
+    print("step   time  prompt                         ran instead       decision stage       scores                      latency")
     result = simulate(
         guarded, tracker, DEFAULT_SCRIPT, args.seconds, realtime=args.realtime, capacity=args.buffer,
         on_decision=lambda item: print(item.decision.summary_line(), flush=True),
