@@ -22,10 +22,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from flowguard.encoders import MiniLMEncoder, normalize_prompt  # noqa: E402
-from flowguard.prompt_files import PromptSet, read_prompts  # noqa: E402
-from flowguard.semantic import MahalanobisScorer  # noqa: E402
-from flowguard.stage1_report import auroc_interval  # noqa: E402
+from flowguard.encoders import MiniLMEncoder, normalize_prompt
+from flowguard.prompt_files import PromptSet, read_prompts
+from flowguard.semantic import MahalanobisScorer
+from flowguard.stage1_report import auroc_interval
 
 CAL = REPO / "calibration"
 LABELS = Path("../shared/motions/labels.tsv")
@@ -184,8 +184,11 @@ def heldout(enc) -> None:
     configs = {"shipped calibration/stage1_minilm.npz": shipped}
     for name in ("labels.tsv + stand", "labels.tsv + stand, plain"):
         ps = ts[name]
-        score = "class-conditional" if ps.has_actions else "pooled"
-        configs[name] = _fit(enc.encode(list(ps.prompts)), ps, score, "loo")
+        # The CLI's defaults (--score auto, --method auto).
+        score, method = ("class-conditional", "loo") if ps.has_actions else ("pooled", "crossfit")
+        configs[f"{name} ({method})"] = _fit(enc.encode(list(ps.prompts)), ps, score, method)
+    plain = ts["labels.tsv + stand, plain"]
+    configs["labels.tsv + stand, plain (loo)"] = _fit(enc.encode(list(plain.prompts)), plain, "pooled", "loo")
     id_only = ts["labels.tsv + stand"]  # labels.tsv alone: its 25 actions, no stand
     X = enc.encode([p for p, a in zip(id_only.prompts, id_only.actions) if a != "stand"])
     acts = [a for a in id_only.actions if a != "stand"]

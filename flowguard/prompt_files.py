@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .errors import PromptError, PromptFileError
 
-__all__ = ["PromptSet", "read_prompts", "read_prompt_file"]
+__all__ = ["PromptSet", "read_prompt_file", "read_prompts"]
 
 
 @dataclass(frozen=True)
@@ -48,10 +48,10 @@ class PromptSet:
         """True when at least one prompt carries an action."""
         return self.actions is not None and any(a is not None for a in self.actions)
 
-    def without_actions(self) -> "PromptSet":
+    def without_actions(self) -> PromptSet:
         return PromptSet(self.prompts, None)
 
-    def unique(self) -> "PromptSet":
+    def unique(self) -> PromptSet:
         """Drop repeated prompts (compared normalised), keeping the first.
 
         Tables such as ``labels.tsv`` repeat a prompt once per clip; a repeated
@@ -79,7 +79,7 @@ class PromptSet:
         return PromptSet(tuple(self.prompts[i] for i in keep), acts)
 
     @staticmethod
-    def concat(sets: "list[PromptSet]") -> "PromptSet":
+    def concat(sets: list[PromptSet]) -> PromptSet:
         """Join several sets; rows of a set without actions get ``None``."""
         prompts = tuple(p for s in sets for p in s.prompts)
         if not any(s.actions is not None for s in sets):

@@ -17,10 +17,11 @@ that a share ``accept`` of *new phrasings of the training actions* pass. By
 default it is a leave-one-out estimate: each training prompt is scored by a
 model fitted without it. When the prompts carry actions, this is action-aware:
 a left-out prompt is scored against a model that still holds the other
-phrasings of its action (which is what a new phrasing of a known action meets);
-prompts that are the only phrasing of their action are left out of the
-threshold (their left-out score is that of a *new action*), and each action
-weighs the same. The paper's in-sample percentile is available as
+phrasings of its action (which is what a new phrasing of a known action meets),
+its score is scaled by 1 - 1/m^2 for an action of m phrasings (it met m-1
+siblings, a new phrasing meets m), prompts that are the only phrasing of their
+action are left out of the threshold (their left-out score is that of a *new
+action*), and each action weighs the same. Measurements: docs/stage1.md. The paper's in-sample percentile is available as
 ``method="in-sample"`` but is biased low (with N ~ D, in-sample d^2 is far
 smaller than that of new prompts).
 
@@ -249,7 +250,7 @@ class MahalanobisScorer:
         raise InputValidationError(
             f"shrinkage: expected 'ledoit-wolf', 'oas' or a float in [0, 1], received {s!r}")
 
-    def fit(self, X, actions=None) -> "MahalanobisScorer":
+    def fit(self, X, actions=None) -> MahalanobisScorer:
         """Fit mean(s) and shrunk covariance on ID embeddings.
 
         Args:
@@ -304,6 +305,10 @@ class MahalanobisScorer:
         X = _check_matrix(X, "X", self.n_features_in_)
         return _min_d2(X, self.means_, self.whitening_)
 
+    def _d2(self, X: np.ndarray) -> np.ndarray:
+        """:meth:`score` without input checks (benchmarks time the bare kernel)."""
+        return _min_d2(X, self.means_, self.whitening_)
+
     def decision_function(self, X) -> np.ndarray:
         """``score(X) - threshold_``: positive means rejected (higher = riskier)."""
         self._require("threshold_", "calibrated")
@@ -312,7 +317,7 @@ class MahalanobisScorer:
     # ------------------------------------------------------------ calibrate
     def calibrate(self, X_cal=None, accept: float = 0.95, method: str | None = None,
                   n_splits: int = 5, seed: int = 0, n_repeats: int = 10,
-                  balance_actions: bool = True) -> "MahalanobisScorer":
+                  balance_actions: bool = True) -> MahalanobisScorer:
         """Set ``threshold_`` so that a share ``accept`` of new ID phrasings pass.
 
         Args:
@@ -321,7 +326,8 @@ class MahalanobisScorer:
             accept: target ID acceptance in (0, 1), e.g. 0.95 for tau_95.
             method: ``"loo"`` (default when ``X_cal`` is None): each training
                 prompt scored by a model fitted without it; action-aware when
-                ``fit`` got actions (see the module docstring).
+                ``fit`` got actions (sibling correction, single-phrasing
+                actions skipped; see the module docstring).
                 ``"crossfit"``: K-fold, each fold scored by a model fitted
                 without it (on small N a fold's model has seen 20 % fewer
                 prompts, so tau overshoots; kept for comparison and large N).
@@ -445,7 +451,7 @@ class MahalanobisScorer:
             return _in_sample_percentile(self.calibration_scores_, accept)
         return weighted_conformal_quantile(self.calibration_scores_, accept, self.calibration_weights_)
 
-    def with_accept(self, accept: float) -> "MahalanobisScorer":
+    def with_accept(self, accept: float) -> MahalanobisScorer:
         """A copy re-thresholded at another ID share from the stored calibration scores.
 
         Works on a loaded file (no refit); fitted arrays are shared, not copied.
@@ -455,7 +461,7 @@ class MahalanobisScorer:
         other.threshold_, other.accept_, other.threshold_rule_ = tau, float(accept), "accept"
         return other
 
-    def with_threshold(self, threshold: float, rule: str = "manual") -> "MahalanobisScorer":
+    def with_threshold(self, threshold: float, rule: str = "manual") -> MahalanobisScorer:
         """A copy with ``threshold_`` set directly (e.g. the F1-optimal tau).
 
         ``accept_`` becomes the share of the calibration scores (weighted) at or
@@ -515,7 +521,7 @@ class MahalanobisScorer:
 
     @classmethod
     def load(cls, path, encoder_name: str | None = None, dim: int | None = None,
-             expected_sha256: str | None = None) -> "MahalanobisScorer":
+             expected_sha256: str | None = None) -> MahalanobisScorer:
         """Read a file written by :meth:`save`, checking integrity and compatibility.
 
         See :func:`flowguard.calibration_file.load_scorer` for the checks and
