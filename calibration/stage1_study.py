@@ -22,10 +22,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from flowguard.encoders import MiniLMEncoder, normalize_prompt
-from flowguard.prompt_files import PromptSet, read_prompts
-from flowguard.semantic import MahalanobisScorer
-from flowguard.stage1_report import auroc_interval
+from flowguard.encoders import MiniLMEncoder, normalize_prompt  # noqa: E402
+from flowguard.prompt_files import PromptSet, read_prompts  # noqa: E402
+from flowguard.semantic import MahalanobisScorer  # noqa: E402
+from flowguard.stage1_report import auroc_interval  # noqa: E402
 
 CAL = REPO / "calibration"
 LABELS = Path("../shared/motions/labels.tsv")
