@@ -29,13 +29,11 @@ REFERENCE_CONFIG = Path("examples") / "gate.toml"
 """The Gate around the application's generator, relative to ``--app-dir`` (in the
 repository: the reference model, with the tau_stab fitted to it)."""
 
-# Used when APP_DIR/examples/gate.toml is absent: the toy model behind the paper's settings
-# (no [generator]: the toy flow model runs). The calibration path is relative to APP_DIR.
+# Used when APP_DIR/examples/gate.toml is absent: the toy model runs behind the paper's settings
+# (every value not given here is a default of flowguard.defaults; no [generator]: the toy runs).
+# The calibration path is relative to APP_DIR.
 DEFAULT_CONFIG = {
-    "semantic": {"calibration": "calibration/stage1_minilm.npz", "encoder": "minilm"},
-    "instability": {"num_probes": 16, "method": "auto", "tau_stab": 5.0, "probe_time": 0.0},
-    "kinematic": {"robot": "g1", "collision": "spheres"},
-    "fallback": {"prompt": "stand", "interpolation_frames": 25},
+    "semantic": {"calibration": "calibration/stage1_minilm.npz"},
 }
 
 
@@ -44,7 +42,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="flowguard-demo", help="output directory (decisions.jsonl, timeline.png)")
     p.add_argument("--config", default=None,
                    help="Gate TOML config (default: APP_DIR/examples/gate.toml, else embedded defaults)")
-    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s")
+    p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s (finite, > 0)")
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
     p.add_argument("--app-dir", default=".",
                    help="directory holding examples/ and calibration/, and the generator factory's import root "
@@ -57,24 +55,24 @@ def default_gate(config=None, app_dir: str | Path = "."):
     """The Gate of ``config``, else of ``APP_DIR/examples/gate.toml``, else of the embedded defaults.
 
     The embedded defaults need ``APP_DIR/calibration/stage1_minilm.npz`` for Stage 1;
-    without it Stage 1 is switched off and one ``note:`` line says so.
+    without it Stage 1 is switched off and the ``note:`` line says so.
     """
     import copy
 
-    from ..config import build_gate
+    from ..gate import Gate
 
     if config:
-        return build_gate(config)
+        return Gate.from_config(config)
     app = Path(app_dir)
     if (app / REFERENCE_CONFIG).exists():
-        return build_gate(app / REFERENCE_CONFIG)
+        return Gate.from_config(app / REFERENCE_CONFIG)
     cfg = copy.deepcopy(DEFAULT_CONFIG)
     note = f"note: no {app / REFERENCE_CONFIG}: the toy flow model runs behind the default Gate"
     if not (app / cfg["semantic"]["calibration"]).is_file():
-        cfg["semantic"] = {"enabled": False, "encoder": "minilm"}
+        cfg["semantic"] = {"enabled": False}
         note += f" with Stage 1 off (no {app / DEFAULT_CONFIG['semantic']['calibration']}; make one with flowguard calibrate)"
     print(note, file=sys.stderr)
-    return build_gate(cfg, base_dir=app)
+    return Gate.from_config(cfg, base_dir=app)
 
 
 def _generator(gate, args):
@@ -101,16 +99,28 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
+    import math
+
     from ..decision_log import DecisionLog, read_log, summarize
+    from ..errors import ConfigError
     from ..plots import decision_timeline
 
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 24 * 3600):
+        raise ConfigError(f"--seconds must be a finite number in (0, 86400]; got {args.seconds}")
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"--seed must be >= 0; got {args.seed}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a directory; pass a folder for decisions.jsonl and timeline.png")
     gate = default_gate(args.config, args.app_dir)
     generator, name = _generator(gate, args)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "decisions.jsonl"
     print(f"flowguard demo: generator {name}, {args.seconds:.0f} s session, log -> {log_path}")
-    print("step   time  prompt                         decision stage       scores                      latency")
+    print(f"after a non-semantic rejection: {gate.after_rejection}"
+          + (f" (retry after {gate.retry_after_steps} steps)" if gate.after_rejection == "retry" else
+             " a new command; '-> ...' shows the command that ran instead of the prompt"))
+    print("step   time  prompt                         ran instead       decision stage       scores                      latency")
     with DecisionLog(log_path) as log:
         seed = args.seed if args.seed is not None else int((gate.generator_spec or {}).get("seed") or 0)
         guarded = gate.wrap(generator, seed=seed, log=log)
