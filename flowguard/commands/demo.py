@@ -29,12 +29,10 @@ REFERENCE_CONFIG = Path("examples") / "gate.toml"
 """The Gate around the application's generator, relative to ``--app-dir`` (in the
 repository: the reference model, with the tau_stab fitted to it)."""
 
-# Used when APP_DIR/examples/gate.toml is absent: the toy model runs behind the paper's settings
-# (every value not given here is a default of flowguard.defaults; no [generator]: the toy runs).
+# Used when APP_DIR/examples/gate.toml is absent: the toy model behind the library's defaults
+# (no [generator]: the toy flow model runs; every other value comes from flowguard.defaults).
 # The calibration path is relative to APP_DIR.
-DEFAULT_CONFIG = {
-    "semantic": {"calibration": "calibration/stage1_minilm.npz"},
-}
+DEFAULT_CONFIG = {"semantic": {"calibration": "calibration/stage1_minilm.npz"}}
 
 
 def add_parser(sub) -> None:
@@ -55,7 +53,7 @@ def default_gate(config=None, app_dir: str | Path = "."):
     """The Gate of ``config``, else of ``APP_DIR/examples/gate.toml``, else of the embedded defaults.
 
     The embedded defaults need ``APP_DIR/calibration/stage1_minilm.npz`` for Stage 1;
-    without it Stage 1 is switched off and the ``note:`` line says so.
+    without it Stage 1 is switched off and one ``note:`` line says so.
     """
     import copy
 

@@ -53,10 +53,10 @@ def gate_of(spec: str, app_dir: str):
         raise ConfigError("a gated arm needs a Gate: pass --gate-config FILE or set gate in the evaluation plan")
     if ":" in spec and not spec.endswith(".toml"):
         return Component(spec).build(app_dir)
-    from ..config import build_gate
+    from ..gate import Gate
 
     path = Path(spec)
-    return build_gate(path if path.is_absolute() else Path(app_dir) / path)
+    return Gate.from_config(path if path.is_absolute() else Path(app_dir) / path)
 
 
 @lru_cache(maxsize=2)
