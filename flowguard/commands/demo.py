@@ -32,7 +32,7 @@ repository: the reference model, with the tau_stab fitted to it)."""
 # Used when APP_DIR/examples/gate.toml is absent: the toy model behind the library's defaults
 # (no [generator]: the toy flow model runs; every other value comes from flowguard.defaults).
 # The calibration path is relative to APP_DIR.
-DEFAULT_CONFIG = {"semantic": {"calibration": "calibration/stage1_minilm.npz"}}
+DEFAULT_CONFIG: dict[str, dict] = {"semantic": {"calibration": "calibration/stage1_minilm.npz"}}
 
 
 def add_parser(sub) -> None:
