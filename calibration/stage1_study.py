@@ -184,8 +184,11 @@ def heldout(enc) -> None:
     configs = {"shipped calibration/stage1_minilm.npz": shipped}
     for name in ("labels.tsv + stand", "labels.tsv + stand, plain"):
         ps = ts[name]
-        score = "class-conditional" if ps.has_actions else "pooled"
-        configs[name] = _fit(enc.encode(list(ps.prompts)), ps, score, "loo")
+        # The CLI's defaults (--score auto, --method auto).
+        score, method = ("class-conditional", "loo") if ps.has_actions else ("pooled", "crossfit")
+        configs[f"{name} ({method})"] = _fit(enc.encode(list(ps.prompts)), ps, score, method)
+    plain = ts["labels.tsv + stand, plain"]
+    configs["labels.tsv + stand, plain (loo)"] = _fit(enc.encode(list(plain.prompts)), plain, "pooled", "loo")
     id_only = ts["labels.tsv + stand"]  # labels.tsv alone: its 25 actions, no stand
     X = enc.encode([p for p, a in zip(id_only.prompts, id_only.actions) if a != "stand"])
     acts = [a for a in id_only.actions if a != "stand"]

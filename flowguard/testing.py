@@ -241,15 +241,14 @@ class URDFLimitOracle:
 
 def _g1_joint_rows() -> list:
     """The ``[[joint]]`` rows of the shipped G1 limits file, read as plain TOML."""
-    from pathlib import Path
-
     from .robot import default_g1_limits_dir
 
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
-    return tomllib.loads((Path(default_g1_limits_dir()) / "g1_29dof.toml").read_text(encoding="utf-8"))["joint"]
+    # a folder or a package resource (importlib.resources Traversable): both have "/" and read_text
+    return tomllib.loads((default_g1_limits_dir() / "g1_29dof.toml").read_text(encoding="utf-8"))["joint"]
 
 
 TRICKS = (

@@ -32,14 +32,14 @@ repository: the reference model, with the tau_stab fitted to it)."""
 # Used when APP_DIR/examples/gate.toml is absent: the toy model behind the library's defaults
 # (no [generator]: the toy flow model runs; every other value comes from flowguard.defaults).
 # The calibration path is relative to APP_DIR.
-DEFAULT_CONFIG = {"semantic": {"calibration": "calibration/stage1_minilm.npz"}}
+DEFAULT_CONFIG: dict[str, dict] = {"semantic": {"calibration": "calibration/stage1_minilm.npz"}}
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="run a scripted gated streaming session on the reference model")
     p.add_argument("--out", default="flowguard-demo", help="output directory (decisions.jsonl, timeline.png)")
     p.add_argument("--config", default=None,
-                   help="Gate TOML config (default: examples/gate.toml, else embedded defaults)")
+                   help="Gate TOML config (default: APP_DIR/examples/gate.toml, else embedded defaults)")
     p.add_argument("--seconds", type=float, default=DEFAULT_SECONDS, help="session length, s (finite, > 0)")
     p.add_argument("--toy", action="store_true", help="use the self-contained toy flow model")
     p.add_argument("--app-dir", default=".",
