@@ -116,7 +116,7 @@ def decision_records(result: SimResult):
     for i, (item, k) in enumerate(zip(result.played, result.start_tick)):
         frames = np.flatnonzero(result.item == i)
         q = result.robot_q[k]
-        sim = {
+        sim: dict = {
             "played": True, "epoch": item.epoch, "started_s": _f(item.started_s), "ready_s": _f(item.ready_s),
             "played_s": _f(result.times[k]), "slack_ms": _f((result.times[k] - item.ready_s) * 1e3),
             "robot": {
@@ -128,9 +128,9 @@ def decision_records(result: SimResult):
         }
         rows.append((item.started_s, {"schema": LOG_SCHEMA, **item.decision.to_record(), "sim": sim}))
     for item in result.discarded:
-        sim = {"played": False, "epoch": item.epoch, "started_s": _f(item.started_s), "ready_s": _f(item.ready_s),
-               "reason": "generated before a deadline-miss resync; discarded"}
-        rows.append((item.started_s, {"schema": LOG_SCHEMA, **item.decision.to_record(), "sim": sim}))
+        stale = {"played": False, "epoch": item.epoch, "started_s": _f(item.started_s), "ready_s": _f(item.ready_s),
+                 "reason": "generated before a deadline-miss resync; discarded"}
+        rows.append((item.started_s, {"schema": LOG_SCHEMA, **item.decision.to_record(), "sim": stale}))
     rows.sort(key=lambda r: r[0])
     return [r for _, r in rows]
 
