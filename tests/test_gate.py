@@ -149,8 +149,10 @@ def test_joint_limit_violation_by_1e_3_rad(spec, parts):
 
 
 def test_stage_over_budget_is_rejected_and_generator_abandoned(spec, parts):
-    gen = ToyFlowGenerator(spec, embedding_dim=DIM, fault="slow", slow_s=0.3)
-    guarded = make_gate(spec, parts, budgets=StageBudgets(generator_ms=50.0)).wrap(gen)
+    # A budget far above a healthy toy step (a few ms) so a loaded machine does not time out the
+    # step after reset(), and a sleep far above the budget.
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM, fault="slow", slow_s=2.0)
+    guarded = make_gate(spec, parts, budgets=StageBudgets(generator_ms=500.0)).wrap(gen)
     d = guarded.step("walk forward")
     assert d.stages["generator"].status == "timeout"
     assert_fallback(d, "generator", "budget")
