@@ -425,3 +425,67 @@ def run_adversarial_session(gate, generator, oracle: URDFLimitOracle, prompts, s
         scribble()
     counts["changed_after_return"] = sum(not np.array_equal(seg.joint_pos, snap) for seg, snap in kept)
     return counts
+
+
+NEAR_LIMIT_KINDS = ("position_at", "position_ulp_out", "position_ulp_in", "velocity", "acceleration",
+                    "many_joints", "nonfinite", "tiny_dt")
+
+
+def near_limit_segments(oracle: URDFLimitOracle, nominal_q, n: int, *, frames: int = 8, fps: float = 50.0,
+                        seed: int = 0):
+    """``n`` segments that sit on, just inside or one ulp outside a limit of ``oracle``.
+
+    Yields ``(kind, joint_pos (frames, J), prev (2, J), dt)``. Position cases put one joint
+    exactly on its URDF limit, or one ulp (``np.nextafter``) inside or outside it; velocity
+    and acceleration cases scale a step to ``limit * (1 + e)`` with e in +-{0, 1e-15, 1e-12,
+    1e-9, 1e-6, 1e-3}; "many_joints" does that on several joints at once; "nonfinite" and
+    "tiny_dt" break the numbers themselves.
+    """
+    rng = np.random.default_rng(seed)
+    J = len(oracle.joint_names)
+    nominal = np.asarray(nominal_q, dtype=np.float64)
+    dt = 1.0 / fps
+    rel = np.array([0.0, 1e-15, 1e-12, 1e-9, 1e-6, 1e-3])
+    lo, hi, vmax = oracle.q_min, oracle.q_max, oracle.v_max
+    amax = oracle.a_max if oracle.a_max is not None else np.full(J, np.inf)
+    for i in range(n):
+        kind = NEAR_LIMIT_KINDS[i % len(NEAR_LIMIT_KINDS)]
+        j = int(rng.integers(J))
+        q = np.repeat(nominal[None], frames + 2, 0)
+        step_dt = dt
+        if kind.startswith("position"):
+            upper = bool(rng.integers(2))
+            edge = hi[j] if upper else lo[j]
+            if kind == "position_ulp_out":
+                edge = np.nextafter(edge, np.inf if upper else -np.inf)
+            elif kind == "position_ulp_in":
+                edge = np.nextafter(edge, -np.inf if upper else np.inf)
+            q[:, j] = edge  # the whole window on the edge: no motion, only the bound matters
+            q[: int(rng.integers(1, frames + 2)), j] = edge if rng.integers(2) else (lo[j] + hi[j]) / 2
+            q[:2, j] = edge if kind != "position_ulp_out" else (lo[j] + hi[j]) / 2
+        elif kind == "velocity":
+            e = rel[rng.integers(len(rel))] * rng.choice([-1.0, 1.0])
+            v = vmax[j] * (1 + e) * rng.choice([-1.0, 1.0])
+            t0 = int(rng.integers(2, frames + 2))
+            start = (lo[j] + hi[j]) / 2
+            q[:, j] = start
+            q[t0:, j] = start + v * dt  # one step at that speed, then rest (acceleration is checked too)
+        elif kind == "acceleration":
+            e = rel[rng.integers(len(rel))] * rng.choice([-1.0, 1.0])
+            a = amax[j] * (1 + e) * rng.choice([-1.0, 1.0])
+            t0 = int(rng.integers(2, frames + 2))
+            k = np.arange(frames + 2) - t0 + 1
+            q[:, j] = (lo[j] + hi[j]) / 2 + np.where(k > 0, a * dt * dt * k, 0.0)  # speed a*dt from t0 on
+        elif kind == "many_joints":
+            idx = rng.choice(J, size=int(rng.integers(2, J)), replace=False)
+            for jj in idx:
+                e = rel[rng.integers(len(rel))] * rng.choice([-1.0, 1.0])
+                q[:, jj] = np.clip(nominal[jj] + rng.uniform(-1, 1) * 0.1, lo[jj], hi[jj])
+                t0 = int(rng.integers(2, frames + 2))
+                q[t0:, jj] += min(vmax[jj] * (1 + e), amax[jj] * (1 + e) * dt) * dt
+        elif kind == "nonfinite":
+            q[int(rng.integers(frames + 2)), j] = rng.choice([np.nan, np.inf, -np.inf])
+        else:  # tiny_dt
+            step_dt = float(rng.choice([1e-308, 5e-324, 1e-300, 1e-30]))
+            q[int(rng.integers(2, frames + 2)):, j] += rng.choice([0.0, 1e-300, 1e-3])
+        yield kind, q[2:], q[:2], step_dt

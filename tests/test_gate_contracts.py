@@ -1,0 +1,138 @@
+"""Issue 13 (core): typed stage contracts, one result type, per-session state, defaults in one place."""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import inspect
+import subprocess
+import sys
+import tracemalloc
+
+import numpy as np
+import pytest
+from gate_parts import DIM, ID_PROMPTS, OOD_PROMPT, make_gate, make_parts
+
+from flowguard import defaults
+from flowguard.config import SECTIONS, parse_config
+from flowguard.fallback import StandFallback
+from flowguard.instability import DirectionalSensitivity, InstabilityMonitor
+from flowguard.kinematic import KinematicScreen
+from flowguard.protocols import InstabilityStage, KinematicStage, SemanticStage, StageResult
+from flowguard.testing import ToyFlowGenerator
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return KinematicScreen.for_g1().spec
+
+
+@pytest.fixture(scope="module")
+def parts():
+    return make_parts()
+
+
+def test_each_stage_implements_its_protocol(spec, parts):
+    scorer, _ = parts
+    assert isinstance(scorer, SemanticStage)
+    assert isinstance(InstabilityMonitor(), InstabilityStage)
+    assert isinstance(KinematicScreen(spec, collision="spheres"), KinematicStage)
+    assert not isinstance(object(), KinematicStage)
+
+
+def test_every_stage_result_in_a_decision_is_the_one_result_type_with_ms_latencies(spec, parts):
+    guarded = make_gate(spec, parts).wrap(ToyFlowGenerator(spec, embedding_dim=DIM))
+    for prompt in ("walk forward", OOD_PROMPT):
+        d = guarded.step(prompt)
+        assert d.stages and all(type(r) is StageResult for r in d.stages.values())
+        assert all(0 <= r.latency_ms < 60_000 for r in d.stages.values())
+
+
+def test_screen_report_latency_is_in_ms_and_the_kinematic_score_counts_violating_frames(spec, parts):
+    screen = KinematicScreen(spec, collision="spheres")
+    q = np.repeat(np.asarray(spec.nominal_q)[None], 8, 0)
+    report = screen.check(q, 0.02)
+    assert report.latency_ms > 0 and report.latency_s == pytest.approx(report.latency_ms / 1e3)
+    q[3:5, 0] = spec.q_max[0] + 0.01  # two frames out of the position limit
+    bad = screen.check(q, 0.02)
+    assert bad.num_violating_frames >= 2
+    guarded = make_gate(spec, parts).wrap(ToyFlowGenerator(spec, embedding_dim=DIM, fault="limit"))
+    d = guarded.step("walk forward")
+    assert d.stage == "kinematic" and d.stages["kinematic"].score >= 1 and d.stages["kinematic"].threshold == 0
+
+
+def test_each_wrap_has_its_own_monitor_and_reset_clears_it(spec, parts):
+    gate = make_gate(spec, parts)
+    a = gate.wrap(ToyFlowGenerator(spec, embedding_dim=DIM))
+    b = gate.wrap(ToyFlowGenerator(spec, embedding_dim=DIM))
+    assert a.monitor is not b.monitor and a.monitor is not gate.instability
+    for _ in range(3):
+        a.step("walk forward")
+    b.step("walk forward")
+    assert len(a.monitor.history) == 3 and len(b.monitor.history) == 1
+    a.reset()
+    assert len(a.monitor.history) == 0 and a.monitor.step == 0
+    assert len(b.monitor.history) == 1
+
+
+def test_config_modules_do_not_import_the_gate():
+    code = "import flowguard.config, sys; print('flowguard.gate' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"
+
+
+def test_each_default_lives_in_flowguard_defaults():
+    cfg = parse_config({"semantic": {"enabled": False}})
+    assert cfg.instability.tau_stab == defaults.TAU_STAB and cfg.instability.num_probes == defaults.NUM_PROBES
+    assert cfg.fallback.interpolation_frames == defaults.INTERPOLATION_FRAMES
+    assert cfg.fallback.limit_fraction == defaults.LIMIT_FRACTION and cfg.fallback.prompt == defaults.FALLBACK_PROMPT
+    monitor = inspect.signature(InstabilityMonitor).parameters
+    assert monitor["tau_stab"].default is defaults.TAU_STAB and monitor["num_probes"].default is defaults.NUM_PROBES
+    assert inspect.signature(DirectionalSensitivity).parameters["num_probes"].default is defaults.NUM_PROBES
+    fb = {f.name: f.default for f in dataclasses.fields(StandFallback)}
+    assert fb["frames"] is defaults.INTERPOLATION_FRAMES and fb["limit_fraction"] is defaults.LIMIT_FRACTION
+    assert set(SECTIONS) == {"semantic", "instability", "kinematic", "fallback", "budgets", "generator"}
+
+
+def test_config_sections_are_typed_dataclasses_and_round_trip():
+    cfg = parse_config({"semantic": {"enabled": False}, "instability": {"tau_stab": 3}})
+    assert isinstance(cfg.instability.tau_stab, float) and cfg.instability.tau_stab == 3.0
+    assert parse_config(cfg.to_dict()) == cfg
+
+
+def test_the_public_names_of_the_instability_package_are_unchanged():
+    import flowguard
+
+    assert flowguard.DirectionalSensitivity is DirectionalSensitivity
+    assert flowguard.InstabilityMonitor is InstabilityMonitor
+
+
+def test_a_short_soak_keeps_the_python_heap_flat(spec, parts):
+    rng = np.random.default_rng(3)
+    faults = [None, None, None, "raise", "nan_joints", "limit", "velocity_nan", "no_probe"]
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM)
+    guarded = make_gate(spec, parts).wrap(gen)
+    prompts = ID_PROMPTS + [OOD_PROMPT, "nan prompt"]
+
+    def run(n):
+        for _ in range(n):
+            gen.fault = faults[rng.integers(len(faults))]
+            guarded.step(prompts[rng.integers(len(prompts))])
+
+    # Stage 2's probe pool (~1 MB, redrawn when used up) is a bounded cache: leave it out.
+    keep = [tracemalloc.Filter(False, "*/instability/estimator.py"), tracemalloc.Filter(False, tracemalloc.__file__)]
+
+    def heap() -> int:
+        gc.collect()  # exceptions' reference cycles, collected at random points otherwise
+        return sum(stat.size for stat in tracemalloc.take_snapshot().filter_traces(keep).statistics("filename"))
+
+    tracemalloc.start()
+    try:
+        run(250)  # past the monitor's 200 readings and every cache's warm-up
+        base = heap()
+        run(300)
+        grown = heap() - base
+    finally:
+        tracemalloc.stop()
+    # A leaked 8x29 segment per step alone would be ~0.7 MB over 300 steps.
+    assert grown < 250_000, f"Python heap grew by {grown / 1e3:.0f} kB over 300 steps"
