@@ -107,6 +107,7 @@ def summarize(records: Iterable[dict]):
         ("fallback episodes", episodes),
         ("fallback segments", sum(bool(r["fallback"]) for r in records)),
         ("holds (fallback failed)", sum(bool(r["held"]) for r in records)),
+        ("emergency stops (nothing passed Stage 3)", sum(bool(r.get("emergency")) for r in records)),
         ("steps awaiting a new command", sum(bool(r["awaiting"]) for r in records)),
     ]
     counts = pd.DataFrame(rows, columns=["outcome", "steps"]).set_index("outcome")
