@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import resource
 import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
@@ -30,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from gate_parts import DIM, OOD_PROMPT, ID_PROMPTS, make_gate, make_parts  # noqa: E402
 
-from flowguard.decision_log import summarize  # noqa: E402
+from flowguard.decision_log import DecisionLog, read_log, summarize  # noqa: E402
 from flowguard.gate import StageBudgets  # noqa: E402
 from flowguard.kinematic import KinematicScreen  # noqa: E402
 from flowguard.testing import TRICKS, AdversarialGenerator, URDFLimitOracle  # noqa: E402
@@ -56,7 +57,12 @@ def soak(steps: int, trace: bool, seed: int = 0) -> dict:
     guarded = gate.wrap(gen, seed=seed)
     prompts = ID_PROMPTS + [OOD_PROMPT, "nan prompt", "x" * 20_000]
     unsafe = crashes = 0
-    records, memory = [], []
+    memory = []
+    # Decisions go to flowguard's own log file (flushed per line), not a list: the soak must
+    # measure the Gate's memory, not a growing record of it.
+    log_path = Path(tempfile.mkdtemp(prefix="flowguard-soak-")) / "decisions.jsonl"
+    log = DecisionLog(log_path)
+    guarded.log = log
     if trace:
         tracemalloc.start()
     for k in range(steps):
@@ -71,13 +77,13 @@ def soak(steps: int, trace: bool, seed: int = 0) -> dict:
             crashes += 1
             continue
         unsafe += oracle.unsafe_frames(d.executed.joint_pos, 1.0 / d.executed.fps, prev.joint_pos)
-        records.append(d.to_record())
         if (k + 1) % 1000 == 0:
             heap = tracemalloc.get_traced_memory()[0] if trace else 0
             memory.append((k + 1, rss_bytes(), heap))
     if trace:
         tracemalloc.stop()
-    return {"unsafe": unsafe, "crashes": crashes, "records": records, "memory": memory}
+    log.close()
+    return {"unsafe": unsafe, "crashes": crashes, "records": read_log(log_path), "memory": memory}
 
 
 def main() -> int:

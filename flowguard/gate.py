@@ -613,30 +613,38 @@ class GuardedGenerator:
         result = kinematic_result(self.gate.kinematic, segment, state.history)
         if not result.passed:
             raise _Rejection(result)
-        stuck = self._unstoppable(Segment.concat([state.history.tail(2), segment]))
+        stuck = self._no_safe_stop(Segment.concat([state.history.tail(2), segment]))
         if stuck:
             raise _Rejection(replace(result, status="reject", score=1.0, reason=stuck))
         self._check_budget(result, self.budgets.kinematic_ms)
         stages["kinematic"] = result
 
-    def _unstoppable(self, history: Segment) -> str:
-        """Why no fallback could stop the robot inside its position limits after ``history`` ("" if one can).
-
-        Braking at the full acceleration limit from the last two frames' velocity; a
-        segment that ends in such a state would leave the Gate with nothing safe to run.
-        """
-        spec = self.gate.kinematic.spec
-        if history.num_frames < 2 or self.gate.fallback.a_max is None:
-            return ""
+    def _stop(self, history: Segment, hold_frames: int) -> Segment:
+        """Brake every joint at the full acceleration limits from the end of ``history``, then hold."""
         q0 = history.joint_pos[-1]
-        v0 = (q0 - history.joint_pos[-2]) * history.fps
-        stop = self.gate.fallback.stop_positions(q0, v0, history.fps)
-        outside = np.flatnonzero(~((stop >= np.asarray(spec.q_min)) & (stop <= np.asarray(spec.q_max))))
-        if not len(outside):
+        v0 = (q0 - history.joint_pos[-2]) * history.fps if history.num_frames >= 2 else np.zeros_like(q0)
+        brake = self.gate.fallback.braking(q0, v0, history.fps, fraction=1.0)
+        rest = brake[-1] if brake.shape[0] else q0
+        joints = np.concatenate([brake, np.repeat(rest[None], hold_frames, 0)])
+        n = joints.shape[0]
+        return Segment(joints, np.repeat(history.root_pos[-1:], n, 0), np.repeat(history.root_quat_wxyz[-1:], n, 0),
+                       history.fps, {"fallback": "stop"})
+
+    def _no_safe_stop(self, history: Segment) -> str:
+        """Why no stop after ``history`` passes Stage 3 ("" when one does).
+
+        A segment is only accepted when the fallback's last resort, braking at the full
+        acceleration limits and holding, passes Stage 3 (limits and self-collision) from
+        the state it ends in; otherwise a fault at the next step would leave nothing safe
+        to run. Two hold frames suffice: the rest of a hold repeats them.
+        """
+        if self.gate.fallback.a_max is None:
             return ""
-        j = int(outside[0])
-        return (f"kinematic: no stop inside the position limits from the segment's last state "
-                f"({spec.joint_names[j]} at {v0[j]:.3g} rad/s would stop at {stop[j]:.4g} rad)")
+        stop = self._stop(history, 2)
+        screened = kinematic_result(self.gate.kinematic, stop, history.tail(2), "kinematic")
+        if screened.passed:
+            return ""
+        return f"no safe stop from the segment's last state (braking at the full limits: {screened.reason})"
 
     def _check_budget(self, result: StageResult, budget: Optional[float]) -> None:
         if budget is not None and not result.latency_ms <= budget:
@@ -660,20 +668,10 @@ class GuardedGenerator:
         tried = []
         first_unsafe: Optional[Segment] = None
 
-        def stop_and_hold() -> Segment:
-            q0 = history.joint_pos[-1]
-            v0 = (q0 - history.joint_pos[-2]) * history.fps if history.num_frames >= 2 else np.zeros_like(q0)
-            brake = fb.braking(q0, v0, history.fps, fraction=1.0)
-            rest = brake[-1] if brake.shape[0] else q0
-            joints = np.concatenate([brake, np.repeat(rest[None], frames, 0)])
-            n = joints.shape[0]
-            return Segment(joints, np.repeat(history.root_pos[-1:], n, 0), np.repeat(history.root_quat_wxyz[-1:], n, 0),
-                           history.fps, {"fallback": "stop"})
-
         candidates = (
             ("plan", lambda: fb.plan(history)),
             ("plan", lambda: fb.plan(history, brake_fraction=1.0)),
-            ("stop", stop_and_hold),
+            ("stop", lambda: self._stop(history, frames)),
             ("hold", lambda: Segment.hold(history.joint_pos[-1], history.root_pos[-1], history.root_quat_wxyz[-1],
                                           frames, history.fps)),
         )

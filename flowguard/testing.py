@@ -278,7 +278,10 @@ class AdversarialGenerator(ToyFlowGenerator):
         self.hang_s = float(hang_s)
         self.step_index = 0
         self.buffers: list = []  # arrays this generator handed out and may still write
-        self._joint = int(np.random.default_rng(seed).integers(len(self.joint_names)))
+        rng = np.random.default_rng(seed)
+        self._joint = int(rng.integers(len(self.joint_names)))
+        fast = np.flatnonzero(np.asarray(spec.a_max) / 50.0 < 0.5 * np.asarray(spec.v_max))
+        self._fast_joint = int(fast[rng.integers(len(fast))]) if len(fast) else self._joint
         self._v = np.asarray(spec.v_max, dtype=np.float64)
         self._a = np.asarray(spec.a_max, dtype=np.float64)
 
@@ -368,11 +371,21 @@ class AdversarialGenerator(ToyFlowGenerator):
         v_prev = (q_prev - history.joint_pos[-2]) / dt if history.num_frames >= 2 else np.zeros_like(q_prev)
         frames = []
         q, v = q_prev.copy(), v_prev.copy()
+        sign, v_target = 1.0, 0.95 * self._v[j]
+        if trick == "fast_then_fault":
+            # A joint whose speed limit is above a_max * dt (a hold from full speed breaks a_max), moving
+            # towards its farther limit as fast as still leaves room to brake: legal, and dangerous to stop.
+            j = self._fast_joint
+            lo, hi = float(self.spec.q_min[j]), float(self.spec.q_max[j])
+            sign = 1.0 if hi - q[j] > q[j] - lo else -1.0
+            room = 0.9 * ((hi - q[j]) if sign > 0 else (q[j] - lo))
+            T, a = self.future_frames * dt, self._a[j]
+            v_target = min(0.9 * self._v[j], max(0.0, (-T + np.sqrt(T * T + 4 * room / a)) * a / 2))
         for _ in range(self.future_frames):
             if trick == "race_to_limit":
-                v_j = 0.95 * self._v[j]
-            else:  # ramp up to half the speed limit, 90 % of the acceleration limit
-                v_j = min(0.5 * self._v[j], v[j] + 0.9 * self._a[j] * dt)
+                v_j = v_target
+            else:  # ramp up within 90 % of the acceleration limit
+                v_j = sign * v_target
             v_j = float(np.clip(v_j, v[j] - 0.9 * self._a[j] * dt, v[j] + 0.9 * self._a[j] * dt))
             # the other joints brake within their acceleration limits
             v = np.sign(v) * np.maximum(np.abs(v) - 0.9 * self._a * dt, 0.0)

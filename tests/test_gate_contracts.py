@@ -119,8 +119,9 @@ def test_a_short_soak_keeps_the_python_heap_flat(spec, parts):
             gen.fault = faults[rng.integers(len(faults))]
             guarded.step(prompts[rng.integers(len(prompts))])
 
-    # Stage 2's probe pool (~1 MB, redrawn when used up) is a bounded cache: leave it out.
-    keep = [tracemalloc.Filter(False, "*/instability/estimator.py"), tracemalloc.Filter(False, tracemalloc.__file__)]
+    # Only what flowguard's own lines allocate (other tests' threads and hypothesis' caches are not the
+    # Gate's), and not Stage 2's probe pool (~1 MB, redrawn when used up: a bounded cache).
+    keep = [tracemalloc.Filter(True, "*/flowguard/*"), tracemalloc.Filter(False, "*/instability/estimator.py")]
 
     def heap() -> int:
         gc.collect()  # exceptions' reference cycles, collected at random points otherwise
