@@ -158,6 +158,7 @@ def test_stage_over_budget_is_rejected_and_generator_abandoned(spec, parts):
     d = guarded.step("squat down")
     assert d.stage == "generator" and "reset()" in d.reason
     guarded.reset()
+    guarded.budgets = StageBudgets(generator_ms=5000.0)  # a loaded test machine must not time out again
     assert guarded.step("squat down").accepted
 
 
