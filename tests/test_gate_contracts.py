@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import gc
 import inspect
 import subprocess
 import sys
-import tracemalloc
 
 import numpy as np
 import pytest
-from gate_parts import DIM, ID_PROMPTS, OOD_PROMPT, make_gate, make_parts
+from gate_parts import DIM, OOD_PROMPT, make_gate, make_parts
 
 from flowguard import defaults
 from flowguard.config import SECTIONS, parse_config
@@ -107,33 +105,49 @@ def test_the_public_names_of_the_instability_package_are_unchanged():
     assert flowguard.InstabilityMonitor is InstabilityMonitor
 
 
-def test_a_short_soak_keeps_the_python_heap_flat(spec, parts):
-    rng = np.random.default_rng(3)
-    faults = [None, None, None, "raise", "nan_joints", "limit", "velocity_nan", "no_probe"]
-    gen = ToyFlowGenerator(spec, embedding_dim=DIM)
-    guarded = make_gate(spec, parts).wrap(gen)
-    prompts = ID_PROMPTS + [OOD_PROMPT, "nan prompt"]
+SOAK = """
+import gc, tracemalloc
+import numpy as np
+from gate_parts import DIM, ID_PROMPTS, OOD_PROMPT, make_gate, make_parts
+from flowguard.kinematic import KinematicScreen
+from flowguard.testing import ToyFlowGenerator
 
-    def run(n):
-        for _ in range(n):
-            gen.fault = faults[rng.integers(len(faults))]
-            guarded.step(prompts[rng.integers(len(prompts))])
+spec = KinematicScreen.for_g1().spec
+rng = np.random.default_rng(3)
+faults = [None, None, None, "raise", "nan_joints", "limit", "velocity_nan", "no_probe"]
+gen = ToyFlowGenerator(spec, embedding_dim=DIM)
+guarded = make_gate(spec, make_parts()).wrap(gen)
+prompts = ID_PROMPTS + [OOD_PROMPT, "nan prompt"]
 
-    # Only what flowguard's own lines allocate (other tests' threads and hypothesis' caches are not the
-    # Gate's), and not Stage 2's probe pool (~1 MB, redrawn when used up: a bounded cache).
-    keep = [tracemalloc.Filter(True, "*/flowguard/*"), tracemalloc.Filter(False, "*/instability/estimator.py")]
+def run(n):
+    for _ in range(n):
+        gen.fault = faults[rng.integers(len(faults))]
+        guarded.step(prompts[rng.integers(len(prompts))])
 
-    def heap() -> int:
-        gc.collect()  # exceptions' reference cycles, collected at random points otherwise
-        return sum(stat.size for stat in tracemalloc.take_snapshot().filter_traces(keep).statistics("filename"))
+# Only what flowguard's own lines allocate, and not Stage 2's probe pool (~1 MB, redrawn when
+# used up: a bounded cache).
+keep = [tracemalloc.Filter(True, "*/flowguard/*"), tracemalloc.Filter(False, "*/instability/estimator.py")]
 
-    tracemalloc.start()
-    try:
-        run(250)  # past the monitor's 200 readings and every cache's warm-up
-        base = heap()
-        run(300)
-        grown = heap() - base
-    finally:
-        tracemalloc.stop()
+def heap():
+    gc.collect()  # exceptions' reference cycles, collected at random points otherwise
+    return sum(s.size for s in tracemalloc.take_snapshot().filter_traces(keep).statistics("filename"))
+
+tracemalloc.start()
+run(250)  # past the monitor's 200 readings and every cache's warm-up
+base = heap()
+run(300)
+print(heap() - base)
+"""
+
+
+def test_a_short_soak_keeps_the_python_heap_flat():
+    import os
+    from pathlib import Path
+
+    # A fresh interpreter: threads and caches of other tests must not count as the Gate's memory.
+    tests = Path(__file__).resolve().parent
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tests.parent), str(tests), os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", SOAK], capture_output=True, text=True, env=env, check=True)
+    grown = int(out.stdout.strip().splitlines()[-1])
     # A leaked 8x29 segment per step alone would be ~0.7 MB over 300 steps.
     assert grown < 250_000, f"Python heap grew by {grown / 1e3:.0f} kB over 300 steps"
