@@ -461,12 +461,3 @@ def load_generator(spec, app_dir: Optional[os.PathLike] = None):
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"[generator] {factory}(**kwargs) failed: {type(exc).__name__}: {exc}") from exc
 
-
-def __getattr__(name: str):
-    # Kept for callers of the old API (flowguard.experiments); new code calls Gate.from_config.
-    # Imported on access only, so config.py and gate.py do not import each other.
-    if name == "build_gate":
-        from .gate import Gate
-
-        return Gate.from_config
-    raise AttributeError(f"module 'flowguard.config' has no attribute {name!r}")
