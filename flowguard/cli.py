@@ -13,7 +13,7 @@ import sys
 
 from .errors import FlowguardError
 
-COMMANDS = ("calibrate", "score", "demo", "replay", "evaluate")
+COMMANDS = ("calibrate", "score", "demo", "replay", "evaluate", "screen")
 
 
 def build_parser() -> argparse.ArgumentParser:

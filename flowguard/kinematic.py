@@ -29,11 +29,13 @@ from typing import Sequence
 
 import numpy as np
 
+from flowguard.dynamics import DYNAMIC_CHECKS
 from flowguard.errors import ConfigError, InputValidationError, require
 from flowguard.robot import RobotSpec, convex_collision_model
 
 LIMIT_CHECKS = ("position", "velocity", "acceleration")
 ALL_CHECKS = LIMIT_CHECKS + ("self_collision",)
+KNOWN_CHECKS = ALL_CHECKS + DYNAMIC_CHECKS  # dynamic ones: flowguard.dynamics, opt-in
 _KIND = {0: "position", 1: "velocity", 2: "acceleration", 3: "self_collision"}
 _EMPTY_T = np.zeros(0, bool)
 
@@ -51,6 +53,8 @@ class ScreenReport:
             acceleration violation.
         self_collision_rate: SC, share of frames in collision (nan if not checked).
         latency_s: wall time of the check, s.
+        values: dynamic check -> ``(T,)`` per-frame value (ZMP margin m, torque ratio,
+            penetration m, ...; see :mod:`flowguard.dynamics`); empty without them.
         violations: (property) pandas DataFrame with columns frame, joint, kind,
             value, limit, excess; built on first access. For collisions ``joint``
             names the pair ``"a|b"``, ``value`` is the distance (m, for spheres) and
@@ -65,6 +69,7 @@ class ScreenReport:
     self_collision_rate: float
     latency_s: float
     _raw: tuple = field(default=(), repr=False, compare=False)
+    values: dict = field(default_factory=dict, compare=False)
 
     @cached_property
     def violations(self):
@@ -72,7 +77,11 @@ class ScreenReport:
 
         cols = ["frame", "joint", "kind", "value", "limit", "excess"]
         rows = []
-        for kind, frames, names, values, limits in self._raw:
+        for kind, frames, names, values, limits, *excess in self._raw:
+            if excess:  # dynamic checks carry their own excess
+                rows.extend((int(t), n, kind, float(v), float(lim), float(e))
+                            for t, n, v, lim, e in zip(frames, names, values, limits, excess[0]))
+                continue
             for t, n, v, lim in zip(frames, names, values, limits):
                 ex = (lim - v) if kind == "self_collision" else (abs(v) - lim if kind != "position" else
                                                                max(v - lim[1], lim[0] - v))
@@ -92,7 +101,9 @@ class KinematicScreen:
 
     Args:
         spec: the robot (:class:`RobotSpec`).
-        checks: subset of ``("position", "velocity", "acceleration", "self_collision")``.
+        checks: subset of ``("position", "velocity", "acceleration", "self_collision")``
+            plus the dynamic checks ``("balance", "torque", "penetration", "float", "skate")``
+            (:mod:`flowguard.dynamics`; they need the root trajectory in :meth:`check`).
         collision: ``"spheres"`` (the paper's model, fast) or ``"convex"`` (Coal
             convex hulls of the URDF meshes, exact up to hull inflation).
         margin: clearance in m added to the collision test; None uses the sphere
@@ -102,9 +113,9 @@ class KinematicScreen:
     def __init__(self, spec: RobotSpec, checks: Sequence[str] = ALL_CHECKS, collision: str = "spheres",
                  margin: float | None = None):
         checks = tuple(checks)
-        unknown = set(checks) - set(ALL_CHECKS)
+        unknown = set(checks) - set(KNOWN_CHECKS)
         if unknown or not checks:
-            raise ConfigError(f"checks must be a non-empty subset of {ALL_CHECKS}, got {checks}")
+            raise ConfigError(f"checks must be a non-empty subset of {KNOWN_CHECKS}, got {checks}")
         if collision not in ("spheres", "convex"):
             raise ConfigError(f"collision must be 'spheres' or 'convex', got {collision!r}")
         if margin is not None and not (np.isfinite(margin) and margin >= 0):
@@ -121,6 +132,11 @@ class KinematicScreen:
         self._names = np.array(spec.joint_names)
         if self._col:
             self._setup_collision()
+        self._dynamics = None
+        if set(checks) & set(DYNAMIC_CHECKS):
+            from flowguard.dynamics.screen import DynamicScreen
+
+            self._dynamics = DynamicScreen(spec, [c for c in checks if c in DYNAMIC_CHECKS])
 
     @classmethod
     def for_g1(cls, **kw) -> "KinematicScreen":
@@ -210,7 +226,10 @@ class KinematicScreen:
         bad = self._check_root(root_pos, root_quat_wxyz, T)
         if bad:
             return _failed(bad, t0, T)
-        return self._screen(q, q_all, k, float(dt), t0)
+        report = self._screen(q, q_all, k, float(dt), t0)
+        if self._dynamics is not None:
+            report = self._dynamics.extend(report, q, root_pos, root_quat_wxyz, float(dt), t0)
+        return report
 
     def check_batch(self, segments, dt: float) -> "BatchReport":
         """Screen many sequences at once (evaluation: JV/SC over long rollouts).
@@ -223,6 +242,8 @@ class KinematicScreen:
             :class:`BatchReport`; each sequence starts fresh (no ``prev``).
         """
         t0 = time.perf_counter()
+        if self._dynamics is not None:
+            raise ConfigError("check_batch has no root trajectories; screen dynamic checks with check()")
         if isinstance(segments, np.ndarray) and segments.ndim == 3:
             seqs = list(segments)
         elif isinstance(segments, (list, tuple)):
