@@ -1,13 +1,14 @@
 """A reference segment as a floating-base trajectory: finite differences plus one Pinocchio pass.
 
-Velocities are central differences (one-sided at the ends) of the root position, the root
-quaternion and the joint angles; accelerations are central differences of those velocities.
-The root twist is expressed in the pelvis frame, as Pinocchio's free flyer wants it. The CoM
-acceleration is the central difference of the CoM's central difference,
-``(c[t+2] - 2 c[t] + c[t-2]) / (2 dt)^2`` inside (differences are exact for quadratics, ends included) (the 3-point ``(c[t+1] - 2 c[t] + c[t-1]) / dt^2``
-doubles the noise of 30 fps mocap and moved the ZMP by +-4 cm), and the angular-momentum rate the central difference of
-the centroidal angular momentum ``L_G`` (``pinocchio.computeCentroidalMomentum``). A segment
-of fewer than 3 frames is judged as a static pose (all rates zero).
+Velocities are central differences (second-order one-sided at the ends, so exact for
+quadratics) of the root position, the root quaternion and the joint angles; accelerations
+are central differences of those velocities. The root twist is expressed in the pelvis
+frame, as Pinocchio's free flyer wants it. The CoM acceleration is likewise the difference
+of the difference of the CoM positions, ``(c[t+2] - 2 c[t] + c[t-2]) / (2 dt)^2`` inside: the
+wider stencil damps the frame-to-frame noise of 30 fps retargeted mocap, which the 3-point
+second difference passes straight into the ZMP. The angular-momentum rate is the central
+difference of the centroidal angular momentum ``L_G`` (``pinocchio.computeCentroidalMomentum``).
+A segment of fewer than 3 frames is judged as a static pose (all rates zero).
 """
 
 from __future__ import annotations
