@@ -119,19 +119,16 @@ def test_levitation_is_unbalanced_and_floating_on_every_frame(spec, screen):
 
 
 def test_a_motion_accelerating_down_faster_than_gravity_needs_the_floor_to_pull(spec):
-    seg = synthetic.stand(spec, frames=12)
-    t = np.arange(12) / seg.fps
-    rp = seg.root_pos.copy()
-    rp[:, 2] -= 0.5 * 15.0 * (t - t.mean()) ** 2 * 0.02  # small sag, 0.3 m/s^2: feasible
-    ok = DynamicScreen(spec, ("balance",)).check(seg.joint_pos, rp, seg.root_quat_wxyz, 1 / seg.fps)
-    assert ok.ok, ok.reason
-    rp = seg.root_pos.copy()
-    rp[:, 2] -= 0.5 * 12.0 * t**2  # 12 m/s^2 down with the feet on the floor (they sink 1 cm at most)
-    rp[:, 2] += rp[0, 2] - rp[:, 2]  # ... held: undo, then only accelerate the last frames
-    rep = DynamicScreen(spec, ("balance",)).check(seg.joint_pos, seg.root_pos - np.c_[0 * t, 0 * t, 6.0 * t**2],
-                                                 seg.root_quat_wxyz, 1 / seg.fps)
-    assert "floor must pull" in rep.reason
-    assert (rep.results["balance"].details["normal_force_ratio"] < 0).all()
+    """Feet on the floor, pelvis accelerating down at a (m/s^2): F_z = m (g - a) < 0 iff a > g."""
+    seg = synthetic.stand(spec, frames=6)
+    t = np.arange(6) / seg.fps
+    screen = DynamicScreen(spec, ("balance",))
+    for a, pulls in ((8.0, False), (12.0, True)):
+        rp = seg.root_pos - np.c_[0 * t, 0 * t, 0.5 * a * t**2]  # sinks 1.5 cm at most: still in contact
+        rep = screen.check(seg.joint_pos, rp, seg.root_quat_wxyz, 1 / seg.fps)
+        ratio = rep.results["balance"].details["normal_force_ratio"]
+        assert np.allclose(ratio, 1.0 - a / 9.81, atol=1e-9)
+        assert ("floor must pull" in rep.reason) == pulls
 
 
 def test_the_required_normal_force_of_a_static_pose_is_the_weight(spec, screen):
