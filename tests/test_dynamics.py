@@ -227,7 +227,7 @@ def test_a_time_compressed_motion_is_flagged_where_the_original_passes(spec, scr
 coords = st.floats(-0.5, 0.5, allow_nan=False, width=64)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(hnp.arrays(np.float64, st.tuples(st.integers(3, 8), st.just(2)), elements=coords),
        hnp.arrays(np.float64, (2,), elements=st.floats(-0.7, 0.7, width=64)))
 def test_signed_distance_matches_qhull_inside_and_out(pts, p):

@@ -21,7 +21,9 @@ def convex_hull_2d(points, eps: float = 1e-12) -> list:
 
     One vertex for coincident points, two (the extremes) for collinear ones, none for none.
     """
-    pts = sorted(set(map(tuple, np.asarray(points, dtype=np.float64).reshape(-1, 2).tolist())))
+    # Points closer than 1 nm are one point: a near-duplicate makes a tiny edge whose cross
+    # products fall under eps and pops true hull vertices.
+    pts = sorted(set(map(tuple, np.round(np.asarray(points, dtype=np.float64).reshape(-1, 2), 9).tolist())))
     if len(pts) <= 2:
         return pts
 

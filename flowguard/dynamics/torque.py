@@ -11,7 +11,8 @@ with ``A f = [sum f_i; sum (p_i - p_base) x f_i]`` and ``W`` weighting moments b
 ``1 / (0.1 m)^2`` against forces (proxsuite dense QP; units of body weight). The joint
 torques are then ``rnea(q, v, a, f_ext)[6:]`` with the forces applied to the foot joints;
 the check compares ``|tau_j| / effort_j`` with ``torque_ratio``. Whatever wrench the QP
-cannot produce (``base_residual``) is the balance check's business, not this one's.
+cannot produce (``base_residual``) is the balance check's business, not this one's. With one
+foot on the floor there is nothing to split: that foot takes the whole wrench (no QP).
 """
 
 from __future__ import annotations
@@ -114,21 +115,28 @@ def check_torque(model, data, feet: FootModel, traj: Trajectory, contacts: Conta
     for t in range(T):
         q, v, a = traj.q[t], traj.v[t], traj.a[t]
         base = pin.rnea(model, data, q, v, a)[:6]
-        mask = contacts.point_contact[t]
-        pts = traj.soles[t][mask]
+        touching = np.flatnonzero(contacts.foot_contact[t])
         R_b = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
-        f = qp.solve(pts, q[:3], R_b @ base[:3], R_b @ base[3:], weight)
-        foot_of = np.repeat(np.arange(len(feet.joint_ids)), P).reshape(-1, P)[mask]
-        for k, j in enumerate(feet.joint_ids):
-            sel = foot_of == k
-            if not sel.any():
-                fext[j] = zero
-                continue
+        force, moment = R_b @ base[:3], R_b @ base[3:]  # world axes, moment about the pelvis origin
+        if len(touching) == 1:
+            # One foot: its wrench is the whole required wrench, no split to choose.
+            k = int(touching[0])
             Hj = traj.foot_frames[t, k]
             Rj, oj = Hj[:3, :3], Hj[:3, 3]
-            f_loc = f[sel] @ Rj  # R_j^T f_i, row-wise
-            r_loc = (pts[sel] - oj) @ Rj
-            fext[j] = pin.Force(f_loc.sum(0), _cross(r_loc, f_loc).sum(0))
+            m_j = moment + np.cross(q[:3] - oj, force)
+            fext[feet.joint_ids[k]] = pin.Force(Rj.T @ force, Rj.T @ m_j)
+        elif len(touching) > 1:
+            mask = contacts.point_contact[t]
+            pts = traj.soles[t][mask]
+            f = qp.solve(pts, q[:3], force, moment, weight)
+            foot_of = np.repeat(np.arange(len(feet.joint_ids)), P).reshape(-1, P)[mask]
+            for k in touching:
+                sel = foot_of == k
+                Hj = traj.foot_frames[t, k]
+                Rj, oj = Hj[:3, :3], Hj[:3, 3]
+                f_loc = f[sel] @ Rj  # R_j^T f_i, row-wise
+                r_loc = (pts[sel] - oj) @ Rj
+                fext[feet.joint_ids[k]] = pin.Force(f_loc.sum(0), _cross(r_loc, f_loc).sum(0))
         full = pin.rnea(model, data, q, v, a, fext)
         for j in feet.joint_ids:
             fext[j] = zero
