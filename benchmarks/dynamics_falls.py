@@ -2,9 +2,8 @@
 
     python benchmarks/dynamics_falls.py --rollouts /tmp/dyn_rollouts --out /tmp/dyn_falls
 
-Real clips: the 50 fps, ground-aligned reference the shipped tracker tracks
-(``examples.tracker.reference``), with the v3 tracker's fall frames from
-``examples/tracker/results/clips.csv``. Rollouts: the npz files of
+Real clips: screened at their own fps after ground alignment (as ``flowguard screen``), with
+the v3 tracker's fall frames from ``examples/tracker/results/clips.csv`` (50 fps, matched by time). Rollouts: the npz files of
 ``benchmarks/dynamics_rollouts.py`` (reference as tracked, fall frame, R per step). Each
 sequence is screened whole (limits + the five dynamic checks); 10-frame windows before the
 fall; label: the fall comes within 50 frames (1 s) after the window. Scores: share of flagged
@@ -29,11 +28,17 @@ sys.path.insert(0, str(ROOT))
 
 CHECKS = ("balance", "torque", "penetration", "float", "skate")
 LIMITS = ("position", "velocity", "acceleration")
+GRID_FPS = 50.0  # the tracker's control rate: fall frames and windows are counted at it
 
 
 def real_sequences(motions: Path, results: Path) -> list:
-    from examples.tracker import reference as refmod
+    """Each clip at its own fps, ground-aligned as ``flowguard screen`` does; the tracker's fall
+    frames (50 fps) are matched by time in :func:`screen_windows`."""
+    from flowguard.commands.screen import load_clip
+    from flowguard.dynamics.contacts import ground_offset
+    from flowguard.robot import RobotSpec
 
+    spec = RobotSpec.g1()
     falls = {}
     with open(results) as fh:
         for row in csv.DictReader(fh):
@@ -42,7 +47,9 @@ def real_sequences(motions: Path, results: Path) -> list:
     for p in sorted(motions.glob("*.npz")):
         if p.stem not in falls:
             continue
-        ref = refmod.ground_align(refmod.resample(refmod.load_clip(p)))
+        ref = load_clip(p)
+        ref["root_pos"] = ref["root_pos"].copy()
+        ref["root_pos"][:, 2] -= ground_offset(spec, ref["joint_pos"], ref["root_pos"], ref["root_quat_wxyz"])
         out.append(dict(name=p.stem, group="real", ref=ref, fall=falls[p.stem], step_R=None, step_frames=None))
     return out
 
@@ -70,7 +77,6 @@ def screen_windows(seqs: list, window: int, horizon: int) -> list:
     rows = []
     for s in seqs:
         ref = s["ref"]
-        T = ref["joint_pos"].shape[0]
         rep = screen.check(ref["joint_pos"], 1.0 / ref["fps"], root_pos=ref["root_pos"], root_quat_wxyz=ref["root_quat_wxyz"])
         if not rep.values:
             raise RuntimeError(f"{s['name']}: screen rejected the input: {rep.reason}")
@@ -81,6 +87,13 @@ def screen_windows(seqs: list, window: int, horizon: int) -> list:
         # ZMP deficit = -margin; airborne or pulling frames have no ZMP: +inf when flagged, -inf when not
         zmp = rep.values["balance"]
         per["ZMP deficit (max)"] = np.where(np.isnan(zmp), np.where(rep.kind_flags["balance"], np.inf, -np.inf), -zmp)
+        # Windows live on the tracker's 50 fps grid (its fall frames); a clip screened at its own
+        # fps (30 fps linearly resampled to 50 gives spiky finite-difference accelerations) is
+        # read at the nearest native frame.
+        T_native = ref["joint_pos"].shape[0]
+        T = int(np.floor((T_native - 1) / ref["fps"] * GRID_FPS + 1e-9)) + 1
+        near = np.minimum(np.round(np.arange(T) / GRID_FPS * ref["fps"]).astype(int), T_native - 1)
+        per = {k: np.asarray(v)[near] for k, v in per.items()}
         starts, labels = window_labels(T, s["fall"], window, horizon)
         sc = window_scores(per, starts, window, reduce={"torque ratio (max)": "max", "ZMP deficit (max)": "max"})
         if s["step_R"] is not None:

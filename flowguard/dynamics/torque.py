@@ -12,7 +12,9 @@ with ``A f = [sum f_i; sum (p_i - p_base) x f_i]`` and ``W`` weighting moments b
 torques are then ``rnea(q, v, a, f_ext)[6:]`` with the forces applied to the foot joints;
 the check compares ``|tau_j| / effort_j`` with ``torque_ratio``. Whatever wrench the QP
 cannot produce (``base_residual``) is the balance check's business, not this one's. With one
-foot on the floor there is nothing to split: that foot takes the whole wrench (no QP).
+foot on the floor the QP is still solved (over its sole points): handing that foot the whole
+wrench would put the CoP anywhere, and an ankle torque past its effort would then restate the
+balance check's verdict rather than the joints'.
 """
 
 from __future__ import annotations
@@ -118,14 +120,7 @@ def check_torque(model, data, feet: FootModel, traj: Trajectory, contacts: Conta
         touching = np.flatnonzero(contacts.foot_contact[t])
         R_b = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
         force, moment = R_b @ base[:3], R_b @ base[3:]  # world axes, moment about the pelvis origin
-        if len(touching) == 1:
-            # One foot: its wrench is the whole required wrench, no split to choose.
-            k = int(touching[0])
-            Hj = traj.foot_frames[t, k]
-            Rj, oj = Hj[:3, :3], Hj[:3, 3]
-            m_j = moment + np.cross(q[:3] - oj, force)
-            fext[feet.joint_ids[k]] = pin.Force(Rj.T @ force, Rj.T @ m_j)
-        elif len(touching) > 1:
+        if len(touching):
             mask = contacts.point_contact[t]
             pts = traj.soles[t][mask]
             f = qp.solve(pts, q[:3], force, moment, weight)
