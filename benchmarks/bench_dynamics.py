@@ -24,16 +24,19 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def median_ms(fn, items, repeats: int) -> float:
+def median_ms(fn, items, repeats: int) -> tuple:
+    """Median (CPU ms, wall ms) per call. CPU time (``process_time``) is the cost: on a shared
+    machine a ``nice``'d process is preempted for tens of ms, which wall time counts."""
     for it in items[:5]:
         fn(it)
-    ts = []
+    cpu, wall = [], []
     for _ in range(repeats):
         for it in items:
-            t = time.perf_counter()
+            c, t = time.process_time(), time.perf_counter()
             fn(it)
-            ts.append(time.perf_counter() - t)
-    return float(np.median(ts) * 1e3)
+            cpu.append(time.process_time() - c)
+            wall.append(time.perf_counter() - t)
+    return float(np.median(cpu) * 1e3), float(np.median(wall) * 1e3)
 
 
 def real_segments(motions: Path, n: int, spec) -> list:
@@ -124,9 +127,9 @@ def main(argv=None) -> int:
                  np.tile(spec.nominal_root_quat_wxyz, (8, 1)), 0.02) for _ in range(args.segments)]
         what = f"{len(segs)} noisy 8-frame stands (no clips found)"
     print(f"Cost per 8-frame segment ({what}; median of {args.repeats} passes)\n")
-    print("| checks | median ms |\n|---|---|")
-    for label, ms in cost_table(segs, args.repeats):
-        print(f"| {label} | {ms:.3f} |")
+    print("| checks | median CPU ms | median wall ms |\n|---|---|---|")
+    for label, (cpu, wall) in cost_table(segs, args.repeats):
+        print(f"| {label} | {cpu:.3f} | {wall:.3f} |")
     print("\nShare of frames flagged (%)\n")
     print("| reference | frames | " + " | ".join(DYNAMIC_CHECKS) + " | any |\n|---|---|" + "---|" * (len(DYNAMIC_CHECKS) + 1))
     for label, n, shares, anyf in synthetic_table(motions):

@@ -107,7 +107,7 @@ def screen_windows(seqs: list, window: int, horizon: int) -> list:
     return rows
 
 
-def auc_table(rows: list, n_boot: int) -> list:
+def auc_table(rows: list, n_boot: int, tau_stab: float) -> list:
     import pandas as pd
 
     from flowguard.dynamics.fall_prediction import bootstrap_auc
@@ -115,16 +115,25 @@ def auc_table(rows: list, n_boot: int) -> list:
     df = pd.DataFrame(rows)
     scores = [c for c in ("R", "JV", *CHECKS, "any dynamic", "torque ratio (max)", "ZMP deficit (max)") if c in df]
     out = []
-    subsets = [("real clips", df[df["group"] == "real"]), ("rollouts", df[df["group"] != "real"])]
+    rollouts = df[df["group"] != "real"]
+    subsets = [("real clips", df[df["group"] == "real"]), ("rollouts", rollouts)]
+    if "R" in df:  # what Stage 2 lets through: does a dynamic check see the falls R misses?
+        subsets.append((f"rollouts, R <= {tau_stab:g}", rollouts[rollouts["R"] <= tau_stab]))
     for label, sub in subsets:
         for c in scores:
             part = sub.dropna(subset=[c])
             if part.empty:
                 continue
             r = bootstrap_auc(part[c].to_numpy(), part["fall_soon"].to_numpy(), part["seq"].to_numpy(), n_boot=n_boot)
+            # operating point: a window is "flagged" when any frame is (R: above tau_stab)
+            flagged = part[c] > (tau_stab if c == "R" else 0.0)
+            y = part["fall_soon"].to_numpy()
+            binary = c not in ("torque ratio (max)", "ZMP deficit (max)")
             out.append({"set": label, "score": c, "windows": r["n"], "positives": r["positives"],
                         "sequences": r["groups"], "falls": int(sub.groupby("seq")["fall_soon"].any().sum()),
-                        "AUC": r["auc"], "lo": r["lo"], "hi": r["hi"]})
+                        "AUC": r["auc"], "lo": r["lo"], "hi": r["hi"],
+                        "flagged_neg": float(flagged[~y].mean()) if binary else float("nan"),
+                        "flagged_pos": float(flagged[y].mean()) if binary and y.any() else float("nan")})
     return out
 
 
@@ -137,6 +146,7 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=10)
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--boot", type=int, default=1000)
+    ap.add_argument("--tau-stab", type=float, default=0.096, help="Stage 2 threshold of examples/gate.toml")
     args = ap.parse_args(argv)
     import pandas as pd
 
@@ -146,12 +156,14 @@ def main(argv=None) -> int:
     rows = screen_windows(seqs, args.window, args.horizon)
     args.out.mkdir(parents=True, exist_ok=True)
     pd.DataFrame(rows).to_csv(args.out / "windows.csv", index=False)
-    table = pd.DataFrame(auc_table(rows, args.boot))
+    table = pd.DataFrame(auc_table(rows, args.boot, args.tau_stab))
     table.to_csv(args.out / "auc.csv", index=False)
-    md = ["| set | score | windows | positives | sequences (falls) | AUC [95% CI] |", "|---|---|---|---|---|---|"]
+    md = ["| set | score | windows (fall-soon) | sequences (with a fall window) | AUC [95% CI] | flagged: no-fall / fall windows |",
+          "|---|---|---|---|---|---|"]
     for _, r in table.iterrows():
-        md.append(f"| {r['set']} | {r['score']} | {r['windows']} | {r['positives']} | {r['sequences']} ({r['falls']}) | "
-                  f"{r['AUC']:.2f} [{r['lo']:.2f}, {r['hi']:.2f}] |")
+        op = "-" if np.isnan(r["flagged_neg"]) else f"{100 * r['flagged_neg']:.0f} % / {100 * r['flagged_pos']:.0f} %"
+        md.append(f"| {r['set']} | {r['score']} | {r['windows']} ({r['positives']}) | {r['sequences']} ({r['falls']}) | "
+                  f"{r['AUC']:.2f} [{r['lo']:.2f}, {r['hi']:.2f}] | {op} |")
     (args.out / "auc.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0
