@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 pin = pytest.importorskip("pinocchio")
-pytest.importorskip("proxsuite")
+pytest.importorskip("proxsuite")  # torque check: extra "control"
 from scipy.spatial import ConvexHull, Delaunay  # noqa: E402
 
 from flowguard.dynamics import DYNAMIC_CHECKS, DynamicsThresholds  # noqa: E402

@@ -57,7 +57,7 @@ class WrenchDistribution:
     """
 
     def __init__(self, slope: float):
-        self._proxqp = require("proxsuite", "robot").proxqp
+        self._proxqp = require("proxsuite", "control").proxqp  # the extra that ships proxsuite
         self.slope = float(slope)
         self._qps: dict = {}
 
