@@ -31,14 +31,14 @@ class DynamicReport:
         reason: "" when ok, else one line (a bad input's reason, or the checks' reasons).
         frame_flags: ``(T,)`` any check flagged the frame.
         results: check name -> :class:`CheckResult` (empty when the input was rejected).
-        latency_s: wall time, s.
+        latency_ms: wall time, ms.
     """
 
     ok: bool
     reason: str
     frame_flags: np.ndarray
     results: dict
-    latency_s: float
+    latency_ms: float
 
 
 class DynamicScreen:
@@ -112,7 +112,7 @@ class DynamicScreen:
         valid = self.validate(joint_pos, root_pos, root_quat_wxyz, dt)
         if isinstance(valid, str):
             n = int(np.shape(joint_pos)[0])
-            return DynamicReport(False, valid, np.ones(n, bool), {}, time.perf_counter() - t0)
+            return DynamicReport(False, valid, np.ones(n, bool), {}, 1e3 * (time.perf_counter() - t0))
         q, rp, rq, dt = valid
         traj = build_trajectory(self._model, self._data, self.feet, q, rp, rq, dt)
         contacts = infer_contacts(traj.soles, dt, self.thresholds)
@@ -128,13 +128,13 @@ class DynamicScreen:
         for r in results.values():
             flags |= r.flags
         reason = "; ".join(r.reason for r in results.values() if r.reason)
-        return DynamicReport(not flags.any(), reason, flags, results, time.perf_counter() - t0)
+        return DynamicReport(not flags.any(), reason, flags, results, 1e3 * (time.perf_counter() - t0))
 
     def extend(self, report, joint_pos, root_pos, root_quat_wxyz, dt: float, t0: float):
         """``report`` (a :class:`~flowguard.kinematic.ScreenReport`) with the dynamic checks added.
 
         Frame flags and reasons are merged, ``kind_flags`` and ``values`` gain one entry per
-        dynamic check, violation rows are appended, and ``latency_s`` counts from ``t0``. JV and
+        dynamic check, violation rows are appended, and ``latency_ms`` counts from ``t0``. JV and
         SC keep their meaning (limit and collision frames only). A bad input flags every frame.
         """
         dyn = self.check(joint_pos, root_pos, root_quat_wxyz, dt)
@@ -142,7 +142,7 @@ class DynamicScreen:
         if not dyn.results:
             return dataclasses.replace(report, ok=False, frame_flags=np.ones(T, bool),
                                        reason="; ".join(r for r in (report.reason, dyn.reason) if r),
-                                       latency_s=time.perf_counter() - t0)
+                                       latency_ms=1e3 * (time.perf_counter() - t0))
         kind_flags = dict(report.kind_flags)
         values = dict(getattr(report, "values", {}) or {})
         raw = list(report._raw)
@@ -156,7 +156,7 @@ class DynamicScreen:
         return dataclasses.replace(report, ok=bool(report.ok and dyn.ok), frame_flags=frame_flags,
                                    reason="; ".join(r for r in (report.reason, dyn.reason) if r),
                                    kind_flags=kind_flags, values=values, _raw=tuple(raw),
-                                   latency_s=time.perf_counter() - t0)
+                                   latency_ms=1e3 * (time.perf_counter() - t0))
 
 
 _CHECKS = {"balance": check_balance, "penetration": check_penetration, "float": check_float, "skate": check_skate}
