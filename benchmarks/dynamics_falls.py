@@ -70,7 +70,7 @@ def rollout_sequences(folder: Path) -> list:
 
 def screen_windows(seqs: list, window: int, horizon: int) -> list:
     from flowguard.dynamics.fall_prediction import window_labels, window_scores
-    from flowguard.experiments import window_table
+    from flowguard.eval.analysis import window_table
     from flowguard.kinematic import KinematicScreen
 
     screen = KinematicScreen.for_g1(checks=LIMITS + CHECKS)

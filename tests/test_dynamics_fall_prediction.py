@@ -11,7 +11,7 @@ from flowguard.errors import InputValidationError
 
 @pytest.mark.parametrize("fall", [None, 137, 40, 5])
 def test_windows_and_labels_agree_with_the_stage2_window_table(fall):
-    from flowguard.experiments import window_table
+    from flowguard.eval.analysis import window_table
 
     T = 300
     valid = T if fall is None else fall

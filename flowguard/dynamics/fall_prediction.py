@@ -1,6 +1,6 @@
 """Do a check's flags predict a tracker fall? Per-window scores, labels and a clustered bootstrap AUC.
 
-Windows follow the Stage 2 validation (:func:`flowguard.experiments.window_table`): window
+Windows follow the Stage 2 validation (:func:`flowguard.eval.analysis.window_table`): window
 ``w`` covers frames ``[w W, (w + 1) W)``; windows that reach the fall are dropped; the label is
 True when the fall comes less than ``horizon`` frames after the window ends. A window's score
 for a check is the share of its frames the check flags (or the largest per-frame value, for
