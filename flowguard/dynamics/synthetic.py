@@ -23,7 +23,8 @@ def _nominal(spec: RobotSpec, frames: int):
 
 def stand(spec: RobotSpec, frames: int = 50, fps: float = 50.0) -> Segment:
     """The nominal pose held: feasible (CoM over both feet, every torque small)."""
-    return Segment(*_nominal(spec, frames), fps, {"synthetic": "stand"})
+    q, rp, rq = _nominal(spec, frames)
+    return Segment(q, rp, rq, fps, {"synthetic": "stand"})
 
 
 def toe_line_x(spec: RobotSpec) -> float:
