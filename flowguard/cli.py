@@ -15,7 +15,7 @@ import zipfile
 
 from .errors import FlowguardError
 
-COMMANDS = ("calibrate", "score", "demo", "replay", "evaluate")
+COMMANDS = ("calibrate", "score", "demo", "replay", "evaluate", "screen")
 
 
 def build_parser() -> argparse.ArgumentParser:
