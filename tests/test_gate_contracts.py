@@ -89,7 +89,7 @@ def test_each_default_lives_in_flowguard_defaults():
     assert inspect.signature(DirectionalSensitivity).parameters["num_probes"].default is defaults.NUM_PROBES
     fb = {f.name: f.default for f in dataclasses.fields(StandFallback)}
     assert fb["frames"] is defaults.INTERPOLATION_FRAMES and fb["limit_fraction"] is defaults.LIMIT_FRACTION
-    assert set(SECTIONS) == {"semantic", "instability", "kinematic", "fallback", "budgets", "generator"}
+    assert set(SECTIONS) == {"semantic", "instability", "kinematic", "fallback", "budgets", "generator", "tracker"}
 
 
 def test_config_sections_are_typed_dataclasses_and_round_trip():

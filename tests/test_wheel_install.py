@@ -52,9 +52,11 @@ def installed(tmp_path_factory):
     _run([sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "-q", str(wheel)], root, env)
     site = Path(_run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], root, env).stdout.strip())
     # This environment's package folders (cmeel packages such as Pinocchio live in a nested one),
-    # never the checkout itself.
+    # never the checkout's sources. The venv may sit inside the checkout (CI's .venv): its
+    # site-packages is borrowed, but as a plain path entry, so the editable install's .pth finder
+    # there is never run and flowguard can only come from the wheel (checked below).
     borrowed = [p for p in sys.path if ("site-packages" in p or "dist-packages" in p)
-                and not Path(p).resolve().is_relative_to(REPO)]
+                and Path(p).resolve() != REPO]
     (site / "zz_borrowed_dependencies.pth").write_text("\n".join(dict.fromkeys(borrowed)) + "\n")
     work = root / "work"
     work.mkdir()
