@@ -39,7 +39,9 @@ def load_pretrained(variant: str = "reflow", device: str = "cpu", num_threads: O
         raise CalibrationFileError(f"SafeFlow checkpoint missing: {path}; run python -m examples.safeflow.train")
     ck = torch.load(path, map_location="cpu", weights_only=True)
     model = SafeFlowModel(**ck["config"])
-    model.load_state_dict(ck["state_dict"])
+    sd = dict(ck["state_dict"])
+    sd.setdefault("stand_pose", torch.zeros(32))  # written before the data's standing pose was stored
+    model.load_state_dict(sd)
     if "guidance" not in kwargs and "guidance_clamp" in ck:  # the teacher the reflow net was distilled from
         from dataclasses import replace
 

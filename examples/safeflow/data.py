@@ -133,22 +133,122 @@ def _edge_runs(mask: np.ndarray) -> np.ndarray:
 @dataclass
 class Windows:
     """Training tuples: ``feat`` (N, 10, 56) unnormalised, ``prompt_ids`` (N, K) indices into
-    ``prompts`` (-1 padded), ``clip_ids`` (N,), ``stand`` (N,) bool."""
+    ``prompts`` (-1 padded), ``clip_ids`` (N,) (-1 for synthetic windows), ``stand`` (N,) bool,
+    ``onset`` (N,) bool (quiet history, moving future: the action starts here) and ``weight``
+    (N,) sampling weights (see :func:`sampling_weights`)."""
 
     feat: np.ndarray
     prompt_ids: np.ndarray
     clip_ids: np.ndarray
     stand: np.ndarray
     prompts: list
+    onset: Optional[np.ndarray] = None
+    weight: Optional[np.ndarray] = None
 
 
-def make_windows(clips: list, kin, stride: int = 1) -> Windows:
-    """Sliding (2 + 8)-frame windows of every clip; quiet windows at clip ends get stand prompts."""
+@dataclass(frozen=True)
+class StandPose:
+    """The data's standing pose: median over the quiet lead-in frames of the clips.
+
+    ``joint_pos`` (29,) rad, ``height`` m, ``roll``/``pitch`` rad (pelvis). The generator starts
+    its rollouts here (``initial_history()``), on the data rather than off it.
+    """
+
+    joint_pos: np.ndarray
+    height: float
+    roll: float
+    pitch: float
+
+
+def stand_pose(clips: list) -> StandPose:
+    """Median pose over the quiet frames that start the clips (lead-in idle)."""
+    from .features import quat_to_euler_zyx
+
+    q, h, rp = [], [], []
+    for c in clips:
+        quiet = _edge_runs(quiet_frames(c))
+        n = 0
+        while n < len(quiet) and quiet[n]:
+            n += 1
+        if n:
+            q.append(c.joint_pos[:n]); h.append(c.root_pos[:n, 2]); rp.append(quat_to_euler_zyx(c.root_quat[:n])[:, :2])
+    q, h, rp = np.concatenate(q), np.concatenate(h), np.concatenate(rp)
+    return StandPose(np.median(q, 0), float(np.median(h)), float(np.median(rp[:, 0])), float(np.median(rp[:, 1])))
+
+
+def static_windows(poses: np.ndarray, heights: np.ndarray, rp: np.ndarray, kin) -> np.ndarray:
+    """(N, 10, 56) feature windows that hold one pose still (zero velocity, feet down).
+
+    Args:
+        poses: (N, 29) rad; heights: (N,) m; rp: (N, 2) pelvis roll, pitch, rad.
+    """
+    from .features import FEAT_DIM, MODELED
+
+    N, L = len(poses), T_HIST + T_FUT
+    f = np.zeros((N, L, FEAT_DIM), np.float32)
+    f[..., 0], f[..., 1] = np.sin(rp[:, :1]), np.cos(rp[:, :1]) - 1
+    f[..., 2], f[..., 3] = np.sin(rp[:, 1:2]), np.cos(rp[:, 1:2]) - 1
+    f[..., 7] = heights[:, None]
+    f[..., 8:10] = 1.0
+    f[..., 10:33] = poses[:, None, list(MODELED)]
+    return f
+
+
+def _blend_stand_windows(clips: list, pose: StandPose, kin, n: int, rng) -> np.ndarray:
+    """Static windows at the clips' own quiet poses and at blends between the data's standing
+    pose and flowguard's nominal pose (``RobotSpec.g1()``, where the stand fallback ends), so that
+    "stand" from any of these holds still."""
+    from flowguard.robot import RobotSpec
+
+    spec = RobotSpec.g1()
+    nominal = np.asarray(spec.nominal_q, float)
+    nom_h = float(spec.nominal_root_pos[2])
+    quiet_q, quiet_h, quiet_rp = [], [], []
+    from .features import quat_to_euler_zyx
+
+    for c in clips:
+        m = _edge_runs(quiet_frames(c))
+        if m.any():
+            quiet_q.append(c.joint_pos[m]); quiet_h.append(c.root_pos[m, 2])
+            quiet_rp.append(quat_to_euler_zyx(c.root_quat[m])[:, :2])
+    quiet_q, quiet_h, quiet_rp = np.concatenate(quiet_q), np.concatenate(quiet_h), np.concatenate(quiet_rp)
+    half = n // 2
+    i = rng.integers(len(quiet_q), size=half)
+    a = rng.random(n - half)[:, None]
+    base_rp = np.array([pose.roll, pose.pitch])
+    q = np.concatenate([quiet_q[i], (1 - a) * pose.joint_pos + a * nominal])
+    h = np.concatenate([quiet_h[i], (1 - a[:, 0]) * pose.height + a[:, 0] * nom_h])
+    rp = np.concatenate([quiet_rp[i], (1 - a) * base_rp])
+    return static_windows(q, h, rp, kin)
+
+
+def sampling_weights(actions: np.ndarray, onset: np.ndarray, stand_share: float = 0.12,
+                     onset_boost: float = 8.0) -> np.ndarray:
+    """Per-window sampling weights: every action gets the same total weight (1 / its window
+    count, as DART's 1 / duration), "stand" gets ``stand_share`` of the total, and windows at
+    an action's onset count ``onset_boost`` times (the moment the text must decide)."""
+    w = np.zeros(len(actions))
+    names = [a for a in np.unique(actions) if a != "stand"]
+    for a in names:
+        m = actions == a
+        w[m] = (1 - stand_share) / len(names) / m.sum()
+    m = actions == "stand"
+    if m.any():
+        w[m] = stand_share / m.sum()
+    w = w * np.where(onset, onset_boost, 1.0)
+    return w / w.sum()
+
+
+def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, seed: int = 0) -> Windows:
+    """Sliding (2 + 8)-frame windows of every clip, labelled per window: quiet windows at clip
+    ends get stand prompts, the others the clip's prompts; ``onset`` marks windows with a quiet
+    history and a moving future. ``synthetic_stand`` static stand windows are appended
+    (:func:`_blend_stand_windows`, clip id -1)."""
     from .features import INCREMENTAL, encode, foot_contacts
 
     prompts = list(STAND_PROMPTS)
     index = {p: i for i, p in enumerate(prompts)}
-    feats, pids, cids, stands = [], [], [], []
+    feats, pids, cids, stands, onsets, actions = [], [], [], [], [], []
     L = T_HIST + T_FUT
     for ci, c in enumerate(clips):
         con = foot_contacts(kin, c.joint_pos, c.root_pos, c.root_quat, FPS)
@@ -168,8 +268,21 @@ def make_windows(clips: list, kin, stride: int = 1) -> Windows:
             pids.append([0, 1, 2] if st else ids)
             cids.append(ci)
             stands.append(st)
+            onsets.append(bool(quiet[s:s + T_HIST].all()) and not st)
+            actions.append("stand" if st else c.action)
+    feat = np.stack(feats)
+    if synthetic_stand > 0:
+        extra = _blend_stand_windows(clips, stand_pose(clips), kin, synthetic_stand, np.random.default_rng(seed))
+        feat = np.concatenate([feat, extra])
+        pids += [[0, 1, 2]] * len(extra)
+        cids += [-1] * len(extra)
+        stands += [True] * len(extra)
+        onsets += [False] * len(extra)
+        actions += ["stand"] * len(extra)
     K = max(len(p) for p in pids)
     pid = np.full((len(pids), K), -1, np.int64)
     for i, p in enumerate(pids):
         pid[i, :len(p)] = p
-    return Windows(np.stack(feats), pid, np.array(cids), np.array(stands), prompts)
+    onset = np.array(onsets)
+    return Windows(feat, pid, np.array(cids), np.array(stands), prompts, onset,
+                   sampling_weights(np.array(actions), onset))

@@ -11,18 +11,46 @@ from .data import T_HIST
 from .features import FEAT_DIM
 
 
+class AdaLNBlock(nn.Module):
+    """Pre-norm transformer block whose norms are scaled, shifted and gated by a condition
+    vector (DiT's adaLN-Zero): the text acts on every layer, not only through one token."""
+
+    def __init__(self, d_model: int, heads: int, ff: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(d_model, elementwise_affine=False)
+        self.attn = nn.MultiheadAttention(d_model, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(d_model, elementwise_affine=False)
+        self.ff = nn.Sequential(nn.Linear(d_model, ff), nn.GELU(), nn.Linear(ff, d_model))
+        self.mod = nn.Sequential(nn.SiLU(), nn.Linear(d_model, 6 * d_model))
+        nn.init.zeros_(self.mod[1].weight)
+        nn.init.zeros_(self.mod[1].bias)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        s1, b1, g1, s2, b2, g2 = self.mod(c)[:, None].chunk(6, -1)
+        h = self.norm1(x) * (1 + s1) + b1
+        x = x + g1 * self.attn(h, h, h, need_weights=False)[0]
+        h = self.norm2(x) * (1 + s2) + b2
+        return x + g2 * self.ff(h)
+
+
 class VelocityField(nn.Module):
     """Small pre-norm transformer over latent tokens plus time, text and history tokens.
 
     The latent z (B, latent_dim) is cut into ``n_tokens`` tokens; text (B, 384) and the two
     history frames (B, 2, 56) are tokens too, so attention mixes condition and latent.
     ``text=None`` rows use a learned null token (classifier-free guidance).
+
+    With ``adaln`` the blocks are :class:`AdaLNBlock` conditioned on time + text, and the text
+    embedding is centred on the training prompts' mean (``text_mean``) and renormalised first:
+    MiniLM embeddings of short motion labels share a large common component, which left the
+    prompts close together. ``hist_mask`` (training only) replaces the history tokens by a
+    learned null history (history dropout).
     """
 
     def __init__(self, latent_dim: int = 64, n_tokens: int = 4, d_model: int = 128,
-                 layers: int = 3, heads: int = 4, text_dim: int = 384):
+                 layers: int = 3, heads: int = 4, text_dim: int = 384, adaln: bool = False):
         super().__init__()
-        self.latent_dim, self.n_tokens = latent_dim, n_tokens
+        self.latent_dim, self.n_tokens, self.adaln = latent_dim, n_tokens, adaln
         self.tok = latent_dim // n_tokens
         self.z_in = nn.Linear(self.tok, d_model)
         self.text_in = nn.Linear(text_dim, d_model)
@@ -30,9 +58,14 @@ class VelocityField(nn.Module):
         self.null_text = nn.Parameter(torch.zeros(d_model))
         self.time_mlp = nn.Sequential(nn.Linear(64, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
         self.pos = nn.Parameter(torch.randn(n_tokens + 2 + T_HIST, d_model) * 0.02)
-        layer = nn.TransformerEncoderLayer(d_model, heads, 2 * d_model, dropout=0.0,
-                                           batch_first=True, norm_first=True, activation="gelu")
-        self.body = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+        if adaln:
+            self.register_buffer("text_mean", torch.zeros(text_dim))
+            self.null_hist = nn.Parameter(torch.zeros(T_HIST, d_model))
+            self.blocks = nn.ModuleList(AdaLNBlock(d_model, heads, 2 * d_model) for _ in range(layers))
+        else:
+            layer = nn.TransformerEncoderLayer(d_model, heads, 2 * d_model, dropout=0.0,
+                                               batch_first=True, norm_first=True, activation="gelu")
+            self.body = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d_model)
         self.out = nn.Linear(d_model, self.tok)
         nn.init.zeros_(self.out.weight)
@@ -44,15 +77,28 @@ class VelocityField(nn.Module):
         a = 100.0 * u[:, None] * freqs[None]
         return self.time_mlp(torch.cat([a.sin(), a.cos()], -1))
 
-    def forward(self, z, u, hist, text, text_mask=None):
-        """z (B, D), u (B,), hist (B, 2, 56), text (B, 384); text_mask (B,) bool, False = null text."""
+    def forward(self, z, u, hist, text, text_mask=None, hist_mask=None):
+        """z (B, D), u (B,), hist (B, 2, 56), text (B, 384); text_mask (B,) bool, False = null
+        text; hist_mask (B,) bool, False = null history (adaln only)."""
         B = z.shape[0]
         zt = self.z_in(z.view(B, self.n_tokens, self.tok))
+        if self.adaln:
+            text = text - self.text_mean
+            text = text / text.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         tt = self.text_in(text)
         if text_mask is not None:
             tt = torch.where(text_mask[:, None], tt, self.null_text.expand_as(tt))
-        x = torch.cat([zt, self._time(u)[:, None], tt[:, None], self.hist_in(hist)], 1) + self.pos
-        x = self.body(x)
+        ht = self.hist_in(hist)
+        if hist_mask is not None and self.adaln:
+            ht = torch.where(hist_mask[:, None, None], ht, self.null_hist.expand_as(ht))
+        tu = self._time(u)
+        x = torch.cat([zt, tu[:, None], tt[:, None], ht], 1) + self.pos
+        if self.adaln:
+            c = tu + tt
+            for blk in self.blocks:
+                x = blk(x, c)
+        else:
+            x = self.body(x)
         return self.out(self.norm(x[:, :self.n_tokens])).reshape(B, -1)
 
 

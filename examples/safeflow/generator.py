@@ -29,15 +29,18 @@ VARIANTS = {
 class SafeFlowModel(nn.Module):
     """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
 
-    def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4):
+    def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False):
         super().__init__()
         self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
-                           heads=heads, n_tokens=n_tokens)
+                           heads=heads, n_tokens=n_tokens, adaln=adaln)
         self.vae = MotionVAE(latent_dim, hidden)
-        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads)
-        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads)
+        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, adaln=adaln)
+        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, adaln=adaln)
         for name, shape in (("feat_mean", 56), ("feat_std", 56), ("z_mean", latent_dim), ("z_std", latent_dim)):
             self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
+        # the data's standing pose (data.StandPose: 29 joints, height, roll, pitch); all zero in
+        # checkpoints written before it existed, where initial_history() uses the nominal pose
+        self.register_buffer("stand_pose", torch.zeros(32))
 
     def decode_latent(self, hist_n: torch.Tensor, zn: torch.Tensor) -> torch.Tensor:
         """Normalised latent (B, D) -> normalised future features (B, 8, 56)."""
@@ -167,7 +170,23 @@ class SafeFlowGenerator:
         return seg
 
     def initial_history(self, root_height: Optional[float] = None) -> Segment:
-        """Two frames of the nominal standing pose (``RobotSpec.g1()``: knees bent, root at 0.757 m)."""
+        """Two still frames of the data's standing pose (stored in the checkpoint: the median
+        quiet lead-in pose of the training clips, knees nearly straight, pelvis ~0.81 m).
+
+        Checkpoints without it fall back to the nominal pose of ``RobotSpec.g1()`` (knees bent,
+        root at 0.757 m), which lies ~4 normalised units from every training history: from there
+        the first model walked nowhere and "stand" drifted (examples/safeflow/README.md).
+        """
+        sp = self.model.stand_pose.double().numpy()
+        if np.any(sp != 0):
+            h = float(sp[29]) if root_height is None else float(root_height)
+            quat = euler_zyx_to_quat(np.array([sp[30], sp[31], 0.0]))
+            return Segment.hold(sp[:29].copy(), np.array([0.0, 0.0, h]), quat, T_HIST, self.fps)
+        return self.nominal_history(root_height)
+
+    def nominal_history(self, root_height: Optional[float] = None) -> Segment:
+        """Two frames of the nominal standing pose (``RobotSpec.g1()``: knees bent, root at 0.757 m),
+        where flowguard's stand fallback ends."""
         try:
             from flowguard.robot import RobotSpec
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data import STAND_PROMPTS, VAL_CLIPS, default_motions_dir, load_clips, make_windows
+from .data import STAND_PROMPTS, VAL_CLIPS, default_motions_dir, load_clips, make_windows, stand_pose
 from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
@@ -66,9 +66,23 @@ def main(argv=None) -> int:
                     help="extra teacher conditions from closed-loop rollouts of the resumed reflow student")
     ap.add_argument("--screen-pairs", action="store_true",
                     help="distil only teacher samples that pass flowguard.KinematicScreen (limits + spheres)")
+    ap.add_argument("--legacy", action="store_true",
+                    help="the first model's recipe: one text token, uniform windows, no synthetic stand, no history noise")
+    ap.add_argument("--layers", type=int, default=4)
+    ap.add_argument("--synthetic-stand", type=int, default=3000, help="static stand windows added to the data")
+    ap.add_argument("--hist-noise", type=float, default=0.1, help="std of the noise on the flow's history input (normalised units)")
+    ap.add_argument("--hist-drop", type=float, default=0.1, help="share of flow batches rows with the history dropped")
+    ap.add_argument("--text-drop", type=float, default=0.1, help="share of rows with the null text (CFG)")
+    ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
+    ap.add_argument("--student-rollouts", type=int, default=2048,
+                    help="teacher conditions from the student's own rollouts, added halfway through reflow")
     args = ap.parse_args(argv)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
+        args.student_rollouts = min(args.student_rollouts, 256)
+    if args.legacy:
+        args.synthetic_stand, args.hist_noise, args.hist_drop, args.root_weight = 0, 0.0, 0.0, 1.0
+        args.student_rollouts, args.layers = 0, 3
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -77,15 +91,18 @@ def main(argv=None) -> int:
 
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
-    win = make_windows(clips, kin)
+    win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed)
     val_ids = [i for i, c in enumerate(clips) if c.name in VAL_CLIPS]
     tr = ~np.isin(win.clip_ids, val_ids)
-    log(f"{len(clips)} clips, {tr.sum()} train / {(~tr).sum()} val windows, {win.stand.sum()} stand, "
-        f"{len(win.prompts)} prompts")
+    log(f"{len(clips)} clips, {tr.sum()} train / {(~tr).sum()} val windows, {win.stand.sum()} stand "
+        f"({args.synthetic_stand} synthetic), {win.onset.sum()} onset, {len(win.prompts)} prompts")
     emb = torch.from_numpy(_embed(win.prompts))
+    # per-window sampling weights (uniform over actions, onsets boosted) restricted to training
+    w_tr = torch.from_numpy(win.weight[tr] if not args.legacy else np.ones(tr.sum()))
+    draw = lambda n: torch.multinomial(w_tr, n, replacement=True)  # noqa: E731
 
     curves = {}
-    model = SafeFlowModel()
+    model = SafeFlowModel(layers=args.layers, adaln=not args.legacy)
     feat = torch.from_numpy(win.feat)
     ftr = feat[torch.from_numpy(tr)]
     if args.resume:
@@ -102,6 +119,11 @@ def main(argv=None) -> int:
     else:
         model.feat_mean.copy_(ftr.reshape(-1, 56).mean(0))
         model.feat_std.copy_(ftr.reshape(-1, 56).std(0).clamp_min(1e-3))
+        if not args.legacy:
+            sp = stand_pose(clips)
+            model.stand_pose.copy_(torch.tensor(np.r_[sp.joint_pos, sp.height, sp.roll, sp.pitch], dtype=torch.float32))
+            for net in (model.flow, model.reflow):
+                net.text_mean.copy_(emb.mean(0))
     mean, std = model.feat_mean, model.feat_std
     fn = (feat - mean) / std
     fn_tr, fn_va = fn[torch.from_numpy(tr)], fn[torch.from_numpy(~tr)]
@@ -112,13 +134,17 @@ def main(argv=None) -> int:
     opt = torch.optim.AdamW(vae.parameters(), 1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=max(args.vae_steps, 1), pct_start=0.05)
     beta = 1e-3
+    # root deltas (yaw, x, y) integrate into the path: their errors become drift, so weigh them up
+    fw = torch.ones(56)
+    fw[4:7] = args.root_weight
+    fw = fw / fw.mean()
     hist_l, val_l = [], []
     for step in range(args.vae_steps):
-        idx = torch.randint(len(fn_tr), (args.batch,))
+        idx = draw(args.batch)
         w = fn_tr[idx]
         mu, lv = vae.encode(w)
         z = mu + (0.5 * lv).exp() * torch.randn_like(mu)
-        rec = ((vae.decode(w[:, :2], z) - w[:, 2:]) ** 2).mean()
+        rec = (((vae.decode(w[:, :2], z) - w[:, 2:]) ** 2) * fw).mean()
         kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp())).sum(1).mean()
         loss = rec + beta * kl
         opt.zero_grad()
@@ -164,12 +190,12 @@ def main(argv=None) -> int:
                 log(f"{name} {step}: loss {np.mean(hl[-100:]):.4f} val {vl[-1][1]:.4f}")
         curves[name] = (hl, vl)
 
-    def rf_loss(net, z1, hist, text, mask):
+    def rf_loss(net, z1, hist, text, mask, hist_mask=None):
         B = z1.shape[0]
         z0 = torch.randn_like(z1)
         u = torch.rand(B)
         zu = u[:, None] * z1 + (1 - u[:, None]) * z0
-        return ((net(zu, u, hist, text, mask) - (z1 - z0)) ** 2).mean()
+        return ((net(zu, u, hist, text, mask, hist_mask) - (z1 - z0)) ** 2).mean()
 
     vgen = torch.Generator().manual_seed(1)
     vidx = torch.randint(len(zn_va), (1024,), generator=vgen)
@@ -180,11 +206,19 @@ def main(argv=None) -> int:
             torch.manual_seed(123)
             return rf_loss(net, zn_va[vidx], fn_va[vidx, :2], vtext, None).item()
 
+    noise_scale = torch.ones(56)
+    noise_scale[8:10] = 0.0  # contacts stay binary
+
     def flow_batch():
-        idx = torch.randint(len(zn_tr), (args.batch,))
+        idx = draw(args.batch)
         text = emb[_pick_prompts(pid_tr[idx.numpy()], rng)]
-        mask = torch.rand(args.batch) > 0.1  # condition dropout for classifier-free guidance
-        return rf_loss(model.flow, zn_tr[idx], fn_tr[idx, :2], text, mask)
+        mask = torch.rand(args.batch) > args.text_drop  # condition dropout for classifier-free guidance
+        hist = fn_tr[idx, :2]
+        # history noise: the streamed history is never exactly a training one, and two exact
+        # frames identify the clip (and so its label) without the text
+        hist = hist + args.hist_noise * torch.randn_like(hist) * noise_scale
+        hmask = torch.rand(args.batch) > args.hist_drop
+        return rf_loss(model.flow, zn_tr[idx], hist, text, mask, hmask)
 
     flow_train(model.flow, args.flow_steps, 5e-4, flow_batch, "flow")
 
@@ -192,7 +226,7 @@ def main(argv=None) -> int:
     model.eval()
     gcfg = GuidanceConfig(clamp=args.guidance_clamp, lam_col=args.lam_col, col_buffer=args.col_buffer)
     cost = PhysicsCost(kin, gcfg)
-    idx = torch.randint(len(zn_tr), (args.reflow_pairs,))
+    idx = draw(args.reflow_pairs)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
     cond = {
         "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
@@ -209,9 +243,9 @@ def main(argv=None) -> int:
         cond = {k: torch.cat([cond[k], rc[k]]) for k in cond}
         log(f"{args.rollout_pairs} teacher conditions from reflow-student rollouts")
     z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log)
-    if args.screen_pairs:
-        from flowguard.kinematic import KinematicScreen
+    from flowguard.kinematic import KinematicScreen
 
+    if args.screen_pairs:
         keep = screen_pairs(model, cond, z1, KinematicScreen.for_g1())
         log(f"screened pairs: kept {int(keep.sum())}/{len(keep)} that pass KinematicScreen")
         z0, z1 = z0[keep], z1[keep]
@@ -220,12 +254,35 @@ def main(argv=None) -> int:
         p.requires_grad_(True)
     model.train()
     model.reflow.load_state_dict(model.flow.state_dict())
+    pairs = {"z0": z0, "z1": z1, **cond}
 
     def reflow_batch():
-        i = torch.randint(len(z0), (args.batch,))
-        return reflow_loss(model.reflow, z0[i], z1[i], cond["hist"][i], cond["text"][i])
+        i = torch.randint(len(pairs["z0"]), (args.batch,))
+        return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i])
 
-    flow_train(model.reflow, args.reflow_steps, 2e-4, reflow_batch, "reflow")
+    if args.student_rollouts > 0:
+        # DAgger-style against exposure bias: after half the distillation, the guided teacher
+        # also labels the states the student's own streamed rollouts visit
+        half = args.reflow_steps // 2
+        flow_train(model.reflow, half, 2e-4, reflow_batch, "reflow")
+        for p in model.parameters():
+            p.requires_grad_(False)
+        model.eval()
+        train_emb = emb[torch.from_numpy(np.unique(pid_tr[pid_tr >= 0]))].numpy()
+        rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=200, seed=args.seed)
+        rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
+        rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1, log=log)
+        if args.screen_pairs:
+            keep = screen_pairs(model, rc, rz1, KinematicScreen.for_g1())
+            rz0, rz1, rc = rz0[keep], rz1[keep], {k: v[keep] for k, v in rc.items()}
+        pairs = {k: torch.cat([pairs[k], v]) for k, v in {"z0": rz0, "z1": rz1, **rc}.items() if k in pairs}
+        log(f"{len(rz0)} teacher pairs from the student's own rollouts")
+        for p in model.parameters():
+            p.requires_grad_(True)
+        model.train()
+        flow_train(model.reflow, args.reflow_steps - half, 1e-4, reflow_batch, "reflow2")
+    else:
+        flow_train(model.reflow, args.reflow_steps, 2e-4, reflow_batch, "reflow")
 
     # ---- save ------------------------------------------------------------------------------
     args.out.mkdir(parents=True, exist_ok=True)
@@ -234,7 +291,11 @@ def main(argv=None) -> int:
                 "val_clips": list(VAL_CLIPS), "stand_prompts": list(STAND_PROMPTS),
                 "train_seconds": time.time() - t_start,
                 "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col, "col_buffer": args.col_buffer,
-                "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs)}, args.out / "safeflow.pt")
+                "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
+                "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
+                                                          "text_drop", "root_weight", "student_rollouts", "vae_steps",
+                                                          "flow_steps", "reflow_pairs", "reflow_steps")}},
+               args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
     try:

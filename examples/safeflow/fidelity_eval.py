@@ -1,0 +1,118 @@
+"""Text fidelity of the SafeFlow variants on a prompt set, as a CSV (one row per rollout).
+
+    python -m examples.safeflow.fidelity_eval --set heldout --out examples/safeflow/results/fidelity_after.csv
+    python -m examples.safeflow.fidelity_eval --set dev --variants reflow --checkpoint /tmp/run/safeflow.pt
+
+Every rollout is streamed from the generator's own ``initial_history()`` (as
+``python -m examples.safeflow.rollout``) for ``--frames`` frames. Columns: the physical
+measurements and signature verdict (:mod:`examples.safeflow.fidelity`), the action classifier's
+rank of the prompt's action (1 = top-1), and JV (position, velocity, acceleration) and SC share
+of frames from ``flowguard.KinematicScreen.for_g1()``. Stand prompts also get a 10 s (500-frame)
+rollout whose largest horizontal root distance from the start is ``stand_drift_10s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .fidelity import ACCEPTED, HERE, fit_on_real_clips, measure, read_prompt_set, shows_action, sole_heights
+
+SETS = {"heldout": HERE / "heldout_prompts.tsv", "dev": HERE / "dev_prompts.tsv"}
+
+
+def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=print) -> list[dict]:
+    """One dict per (variant, prompt) rollout; see the module docstring for the fields."""
+    from flowguard.encoders import get_encoder
+    from flowguard.kinematic import KinematicScreen
+
+    from . import load_pretrained
+    from .rollout import stream
+
+    clf = fit_on_real_clips()
+    screen = KinematicScreen.for_g1()
+    emb = get_encoder("minilm").encode([p for _, p in rows])
+    out = []
+    for variant in variants:
+        gen = load_pretrained(variant, checkpoint=checkpoint)
+        t0 = time.time()
+        for (action, prompt), e in zip(rows, emb):
+            lat: list = []
+            seg = stream(gen, e, frames, seed=seed, latencies=lat)
+            soles = sole_heights(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz)
+            m = measure(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, seg.fps, soles)
+            probs = clf.proba(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, soles)
+            rep = screen.check(seg.joint_pos, 1.0 / seg.fps, root_pos=seg.root_pos, root_quat_wxyz=seg.root_quat_wxyz)
+            row = dict(variant=variant, action=action, prompt=prompt, signature=int(shows_action(action, m)),
+                       clf_rank=clf.rank(action, probs), clf_top=max(probs, key=probs.get),
+                       clf_top_action=min(ACCEPTED, key=lambda a: clf.rank(a, probs)),
+                       JV=rep.joint_limit_violation_rate, SC=rep.self_collision_rate,
+                       **{f"JV_{k}": float(np.mean(v)) for k, v in rep.kind_flags.items() if k != "self_collision"},
+                       step_ms=1e3 * float(np.median(lat)), **m.as_dict())
+            if action == "stand":
+                s10 = stream(gen, e, 500, seed=seed)
+                row["stand_drift_10s"] = float(np.linalg.norm(s10.root_pos[:, :2] - s10.root_pos[0, :2], axis=1).max())
+            out.append(row)
+        log(f"{variant}: {len(rows)} prompts in {time.time() - t0:.0f} s")
+    return out
+
+
+def summarise(rows: list[dict]) -> str:
+    """Markdown table: per action and variant, signature share, classifier top-1 / top-3, JV, SC."""
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    actions = list(dict.fromkeys(r["action"] for r in rows))
+    lines = ["| action | " + " | ".join(f"{v} sig / top1 / top3" for v in variants) + " |",
+             "|---|" + "---|" * len(variants)]
+    for a in actions + ["all"]:
+        cells = []
+        for v in variants:
+            rs = [r for r in rows if r["variant"] == v and (a == "all" or r["action"] == a)]
+            sig = np.mean([r["signature"] for r in rs])
+            t1 = np.mean([r["clf_rank"] == 1 for r in rs])
+            t3 = np.mean([r["clf_rank"] <= 3 for r in rs])
+            cells.append(f"{100 * sig:.0f} % / {100 * t1:.0f} % / {100 * t3:.0f} %")
+        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("| variant | JV % | JV pos / vel / acc % | SC % | stand drift 10 s (m, max over stand prompts) | step ms |")
+    lines.append("|---|---|---|---|---|---|")
+    for v in variants:
+        rs = [r for r in rows if r["variant"] == v]
+        jk = " / ".join(f"{100 * np.mean([r.get(f'JV_{k}', np.nan) for r in rs]):.2f}"
+                        for k in ("position", "velocity", "acceleration"))
+        drift = [r["stand_drift_10s"] for r in rs if "stand_drift_10s" in r]
+        lines.append(f"| {v} | {100 * np.mean([r['JV'] for r in rs]):.2f} | {jk} | {100 * np.mean([r['SC'] for r in rs]):.2f} "
+                     f"| {max(drift) if drift else float('nan'):.3f} | {np.median([r['step_ms'] for r in rs]):.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--set", choices=sorted(SETS), default="heldout")
+    ap.add_argument("--variants", nargs="+", default=["flow", "guided", "reflow"],
+                    choices=["flow", "guided", "reflow"])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--out", type=Path, required=True, help="CSV path (a .md summary is written next to it)")
+    args = ap.parse_args(argv)
+    rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, args.seed,
+                    log=lambda m: print(m, file=sys.stderr, flush=True))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(args.out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, keys)
+        w.writeheader()
+        w.writerows(rows)
+    table = summarise(rows)
+    args.out.with_suffix(".md").write_text(table + "\n")
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

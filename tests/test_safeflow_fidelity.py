@@ -1,0 +1,147 @@
+"""Text-fidelity pieces of the reference generator: the feature pipeline round-trips real clips,
+"stand" stands, and the fidelity metric recognises real motion."""
+
+import numpy as np
+import pytest
+import torch
+
+from examples.safeflow import CHECKPOINT
+from examples.safeflow.data import T_FUT, T_HIST, default_motions_dir, load_clips, make_windows
+from examples.safeflow.features import decode, euler_zyx_to_quat, quat_to_euler_zyx
+from examples.safeflow.fidelity import (ACCEPTED, RULES, heading_path, local_velocity, measure, read_prompt_set,
+                                        shows_action, HERE)
+
+MOTIONS = default_motions_dir()
+needs_motions = pytest.mark.skipif(not (MOTIONS / "labels.tsv").exists(),
+                                   reason=f"real G1 clips not found at {MOTIONS} (set FLOWGUARD_MOTIONS)")
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return load_clips(MOTIONS)
+
+
+# ---- geometry and signatures on synthetic motion (analytic answers) -------------------------
+def _line(T=301, speed=0.4, yaw=1.0, lateral=False):
+    """Pelvis moving at ``speed`` m/s along (or, with ``lateral``, across) a heading of ``yaw``."""
+    t = np.arange(T) / 50.0
+    d = np.array([np.cos(yaw), np.sin(yaw)]) if not lateral else np.array([-np.sin(yaw), np.cos(yaw)])
+    root = np.c_[speed * t[:, None] * d, np.full(T, 0.8)]
+    quat = np.tile(euler_zyx_to_quat(np.array([0.0, 0.0, yaw])), (T, 1))
+    return root, quat
+
+
+def test_heading_frame_path_and_velocity_are_yaw_invariant():
+    root, quat = _line(yaw=2.5)
+    p = heading_path(root, quat)
+    np.testing.assert_allclose(p[-1], [0.4 * 6.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(local_velocity(root, quat), np.tile([0.4, 0.0], (300, 1)), atol=1e-9)
+    root, quat = _line(yaw=-0.7, lateral=True)
+    np.testing.assert_allclose(heading_path(root, quat)[-1], [0.0, 0.4 * 6.0], atol=1e-9)
+
+
+def test_signature_rules_on_synthetic_motion():
+    T = 301
+    jp = np.zeros((T, 29))
+    soles = np.zeros((T, 2))
+    root, quat = _line(T, speed=0.4)
+    walk = measure(jp, root, quat, soles=soles)
+    assert shows_action("walk", walk) and not shows_action("stand", walk)
+    still = measure(jp, np.tile([0.0, 0.0, 0.8], (T, 1)), np.tile([1.0, 0, 0, 0], (T, 1)), soles=soles)
+    assert shows_action("stand", still) and not shows_action("walk", still)
+    # a 0.2 s flight while moving forward 0.5 m is a forward jump; standing still is not
+    soles_j = soles.copy()
+    soles_j[100:110] = 0.12
+    jump = measure(jp, _line(T, speed=0.1)[0], quat, soles=soles_j)
+    assert jump.flight_frames == 10 and shows_action("jump_forward", jump)
+    assert not shows_action("jump_forward", still)
+    # one sole up 0.15 m for 2 s: single-foot balance and a kick-height foot
+    soles_b = soles.copy()
+    soles_b[50:150, 0] = 0.15
+    bal = measure(jp, np.tile([0.0, 0.0, 0.8], (T, 1)), np.tile([1.0, 0, 0, 0], (T, 1)), soles=soles_b)
+    assert bal.single_support_s == pytest.approx(2.0) and shows_action("single_foot_balance", bal)
+    with pytest.raises(KeyError):
+        shows_action("moonwalk", bal)
+
+
+def test_prompt_sets_are_disjoint_and_out_of_the_training_labels():
+    held = read_prompt_set(HERE / "heldout_prompts.tsv")
+    dev = read_prompt_set(HERE / "dev_prompts.tsv")
+    assert {a for a, _ in held} <= set(RULES) and {a for a, _ in held} <= set(ACCEPTED)
+    assert not {p for _, p in held} & {p for _, p in dev}
+    if (MOTIONS / "labels.tsv").exists():
+        import csv
+
+        with open(MOTIONS / "labels.tsv") as fh:
+            train = {r["prompt"] for r in csv.DictReader(fh, delimiter="\t")}
+        assert not {p for _, p in held + dev} & train
+
+
+# ---- real clips ------------------------------------------------------------------------------
+@needs_motions
+def test_streamed_feature_pipeline_returns_the_root_path(clips):
+    """Decoding each clip's training windows 8 frames at a time, each continuing from the last
+    decoded frame as the generator does, gives the clip's pelvis path back (< 1 cm over 5 s)."""
+    from examples.safeflow.fk import G1Kinematics
+
+    kin = G1Kinematics()
+    picked = [c for c in clips if c.name in ("gmt_basic_walk", "gmt_walk_stand", "holosoma_crawl_slope",
+                                             "asap_APT_level1", "asap_single_foot_balance_level1")]
+    assert len(picked) == 5 and all(len(c.root_pos) > 260 for c in picked)
+    win = make_windows(picked, kin)
+    for ci, c in enumerate(picked):
+        f = win.feat[win.clip_ids == ci]  # window s starts at frame s
+        yaw = quat_to_euler_zyx(c.root_quat)[:, 2]
+        yaw0, xy0 = torch.tensor([yaw[1]], dtype=torch.float64), torch.tensor(c.root_pos[None, 1, :2])
+        out = []
+        for s in range(0, 250, T_FUT):  # history = frames s, s+1; future = s+2 .. s+9
+            fut = torch.tensor(f[s, T_HIST:], dtype=torch.float64)[None]
+            _, root, rpy = decode(fut, yaw0, xy0)
+            out.append(root[0].numpy())
+            yaw0, xy0 = rpy[:, -1, 2], root[:, -1, :2]
+        path = np.concatenate(out)[:250]
+        err = np.linalg.norm(path - c.root_pos[2:252], axis=1).max()
+        assert err < 0.01, f"{c.name}: streamed root path off by {err:.4f} m"
+
+
+@needs_motions
+def test_signatures_hold_on_their_own_real_clips(clips):
+    by_action = {}
+    for c in clips:
+        by_action.setdefault(c.action, []).append(shows_action(c.action, measure(c.joint_pos, c.root_pos, c.root_quat))
+                                                  if c.action in RULES else None)
+    for a in ("walk", "squat", "crawl", "kick", "single_foot_balance"):
+        assert all(by_action[a]), f"{a}: {by_action[a]}"
+    assert np.mean(by_action["jump_forward"]) >= 0.8 and np.mean(by_action["side_jump"]) >= 0.5
+
+
+@needs_motions
+def test_classifier_ranks_an_unseen_real_squat_clip_as_squat(clips):
+    from examples.safeflow.data import _edge_runs, quiet_frames
+    from examples.safeflow.fidelity import ActionClassifier
+
+    held = next(c for c in clips if c.name == "asap_squat_level2")
+    clf = ActionClassifier().fit([(c.joint_pos, c.root_pos, c.root_quat, c.action, _edge_runs(quiet_frames(c)))
+                                  for c in clips if c is not held])
+    probs = clf.proba(held.joint_pos, held.root_pos, held.root_quat)
+    assert clf.rank("squat", probs) == 1, sorted(probs.items(), key=lambda kv: -kv[1])[:3]
+    assert shows_action("squat", measure(held.joint_pos, held.root_pos, held.root_quat))
+    assert not shows_action("stand", measure(held.joint_pos, held.root_pos, held.root_quat))
+
+
+# ---- the shipped checkpoint ------------------------------------------------------------------
+@pytest.mark.skipif(not CHECKPOINT.exists(), reason=f"no shipped checkpoint at {CHECKPOINT}")
+@pytest.mark.parametrize("start", ["initial_history", "nominal_history"])
+def test_stand_prompt_stays_put_for_10_s(start):
+    from flowguard.encoders import get_encoder
+
+    from examples.safeflow import load_pretrained
+    from examples.safeflow.rollout import stream
+
+    gen = load_pretrained("reflow")
+    emb = get_encoder("minilm").encode(["stand"])[0]
+    h = getattr(gen, start)()
+    seg = stream(gen, emb, 500, seed=0, history=h)
+    drift = np.linalg.norm(seg.root_pos[:, :2] - h.root_pos[-1, :2], axis=1).max()
+    assert drift < 0.1, f"'stand' from {start} drifted {drift:.3f} m in 10 s"
+    assert abs(seg.root_pos[-1, 2] - h.root_pos[-1, 2]) < 0.05
