@@ -7,6 +7,12 @@ Long streamed rollouts from the nominal standing pose on the validation actions'
 joint acceleration and CoM speed (mean and max over frames), multimodality (mean pairwise
 joint-space L2 over 10 samples from one history, rad), latency per generation step
 (8 frames; median and p99, 1 torch thread). Ratios are against Flow measured in this run.
+
+Text fidelity (examples/safeflow/fidelity.py) of the same rollouts: "signature %" is the share of
+prompts whose action has a physical signature rule and whose rollout shows it, "clf top-1 %" the
+share the action classifier (trained on windows of the real clips) ranks first among the ten
+prompt-set actions. ``--heldout`` adds the per-action table on the held-out phrasings
+(``python -m examples.safeflow.fidelity_eval``, the numbers of examples/safeflow/README.md).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from examples.safeflow import load_pretrained  # noqa: E402
 from examples.safeflow.data import VAL_CLIPS, default_motions_dir, read_labels  # noqa: E402
+from examples.safeflow import fidelity  # noqa: E402
 from examples.safeflow.fk import G1Kinematics, quat_wxyz_to_matrix  # noqa: E402
 from examples.safeflow.rollout import stream  # noqa: E402
 from flowguard.encoders import get_encoder  # noqa: E402
@@ -35,13 +42,21 @@ FALLBACK_PROMPTS = ("jump and turn around", "jump forward", "kick with the right
                     "shoot a basketball", "step forward twice")
 
 
+# validation clips' actions -> the fidelity module's action names (None: no signature rule)
+FIDELITY_ACTION = {"walk": "walk", "squat": "squat", "kick": "kick", "jump_forward": "jump_forward",
+                   "side_jump": "side_jump", "single_foot_balance": "single_foot_balance",
+                   "step_forward_forward": "step", "step_forward_back": "step"}
+FALLBACK_ACTIONS = ("jump_degree", "jump_forward", "kick", "side_jump", "single_foot_balance", "squat",
+                    "step_forward_back", "walk", "shoot", "step_forward_forward")
+
+
 def val_prompts(n: int) -> list:
-    """The first prompt of each held-out clip's action (or a fixed list without the data)."""
+    """(prompt, action) of the first prompt of each held-out clip (or a fixed list without the data)."""
     try:
         labels = read_labels(default_motions_dir())
-        return [labels[c][1][0] for c in VAL_CLIPS if c in labels][:n]
+        return [(labels[c][1][0], labels[c][0]) for c in VAL_CLIPS if c in labels][:n]
     except Exception:
-        return list(FALLBACK_PROMPTS[:n])
+        return list(zip(FALLBACK_PROMPTS, FALLBACK_ACTIONS))[:n]
 
 
 def physics_series(kin, seg, fps):
@@ -66,17 +81,33 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=500)
     ap.add_argument("--prompts", type=int, default=10)
     ap.add_argument("--png", type=Path, default=ROOT / "examples/safeflow/figures/physics_graphs.png")
+    ap.add_argument("--heldout", action="store_true",
+                    help="also run the per-action fidelity table on examples/safeflow/heldout_prompts.tsv")
     args = ap.parse_args(argv)
-    prompts = val_prompts(args.prompts)
+    pairs = val_prompts(args.prompts)
+    prompts = [p for p, _ in pairs]
+    actions = [FIDELITY_ACTION.get(a) for _, a in pairs]
     emb = get_encoder("minilm").encode(prompts)
+    try:
+        clf = fidelity.fit_on_real_clips()
+    except Exception as exc:  # no clips: signatures only
+        print(f"no action classifier ({exc})", file=sys.stderr)
+        clf = None
     screen = KinematicScreen.for_g1()
     kin = G1Kinematics()
     rows, series = {}, {}
     for label, variant in VARIANTS:
         gen = load_pretrained(variant)
-        jv, sc, acc_m, acc_x, com_m, com_x, mm, lat = [], [], [], [], [], [], [], []
+        jv, sc, acc_m, acc_x, com_m, com_x, mm, lat, sig, top1 = [], [], [], [], [], [], [], [], [], []
         for i, (p, e) in enumerate(zip(prompts, emb)):
             seg = stream(gen, e, args.frames, seed=i, latencies=lat)
+            if actions[i] is not None:
+                soles = fidelity.sole_heights(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz)
+                m = fidelity.measure(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, seg.fps, soles)
+                sig.append(fidelity.shows_action(actions[i], m))
+                if clf is not None:
+                    probs = clf.proba(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, soles)
+                    top1.append(clf.rank(actions[i], probs) == 1)
             rep = screen.check(seg.joint_pos, 1.0 / seg.fps, root_pos=seg.root_pos, root_quat_wxyz=seg.root_quat_wxyz)
             jv.append(rep.joint_limit_violation_rate)
             sc.append(rep.self_collision_rate)
@@ -88,18 +119,26 @@ def main(argv=None) -> int:
         lat = np.asarray(lat) * 1e3
         rows[label] = dict(JV=np.mean(jv), SC=np.mean(sc), acc=np.mean(acc_m), accx=np.mean(acc_x),
                            com=np.mean(com_m), comx=np.mean(com_x), mm=np.mean(mm), med=np.median(lat),
-                           p99=np.percentile(lat, 99), nfe=gen.nfe)
+                           p99=np.percentile(lat, 99), nfe=gen.nfe, sig=np.mean(sig) if sig else np.nan,
+                           top1=np.mean(top1) if top1 else np.nan)
         print(f"  {label}: done", file=sys.stderr)
     base = rows["Flow"]
     print(f"\n{len(prompts)} validation prompts x {args.frames} frames, 50 fps, torch threads = 1\n")
     print("| variant | NFE | JV % | SC % | JV/SC vs Flow | joint acc mean / max (rad/s²) | CoM speed mean / max (m/s) "
-          "| multimodality (rad) | step latency median / p99 (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| multimodality (rad) | step latency median / p99 (ms) | signature % | clf top-1 % |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for label, r in rows.items():
         ratio = lambda k: (r[k] / base[k]) if base[k] > 0 else float("nan")
         print(f"| {label} | {r['nfe']} | {100 * r['JV']:.2f} | {100 * r['SC']:.2f} | {ratio('JV'):.2f} / {ratio('SC'):.2f} "
               f"| {r['acc']:.1f} / {r['accx']:.0f} | {r['com']:.3f} / {r['comx']:.2f} | {r['mm']:.3f} "
-              f"| {r['med']:.1f} / {r['p99']:.1f} |")
+              f"| {r['med']:.1f} / {r['p99']:.1f} | {100 * r['sig']:.0f} | {100 * r['top1']:.0f} |")
+    if args.heldout:
+        from examples.safeflow.fidelity_eval import evaluate, summarise
+
+        rows_h = evaluate([v for _, v in VARIANTS], fidelity.read_prompt_set(fidelity.HERE / "heldout_prompts.tsv"),
+                          300, log=lambda m: print(m, file=sys.stderr))
+        print("\nheld-out phrasings (signature / classifier top-1 / top-3):\n")
+        print(summarise(rows_h))
     try:
         from flowguard.plots import plot_physics_graphs
 

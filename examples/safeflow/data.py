@@ -219,10 +219,36 @@ def _blend_stand_windows(clips: list, pose: StandPose, kin, n: int, rng) -> np.n
     q = np.concatenate([quiet_q[i], (1 - a) * pose.joint_pos + a * nominal])
     h = np.concatenate([quiet_h[i], (1 - a[:, 0]) * pose.height + a[:, 0] * nom_h])
     rp = np.concatenate([quiet_rp[i], (1 - a) * base_rp])
-    return static_windows(q, h, rp, kin)
+    f = static_windows(q, h, rp, kin)
+    _settle(f[: n // 2 * 1], rng)  # half of them: a drifting history that comes to rest
+    return f
 
 
-def sampling_weights(actions: np.ndarray, onset: np.ndarray, stand_share: float = 0.12,
+def _settle(f: np.ndarray, rng) -> None:
+    """In place: give windows a slow drifting history (joint and pelvis velocity) that decays
+    to rest over the future frames, at the same pose. "stand" then means *come to rest* from
+    the small velocities a streamed history carries, not only *stay* at an exact rest."""
+    from .features import MODELED
+
+    N = len(f)
+    L = T_HIST + T_FUT
+    vq = rng.normal(size=(N, len(MODELED))) * rng.uniform(0, 0.01, (N, 1))  # rad/frame (<= ~0.5 rad/s)
+    vxy = rng.normal(size=(N, 2)) * rng.uniform(0, 0.004, (N, 1))           # m/frame (<= ~0.2 m/s)
+    vyaw = rng.normal(size=(N, 1)) * rng.uniform(0, 0.004, (N, 1))          # rad/frame
+    t = np.arange(L) - (T_HIST - 1)                                          # 0 = last history frame
+    decay = np.where(t <= 0, 1.0, 0.6 ** np.clip(t, 0, None))               # velocity factor per frame
+    q0 = f[:, T_HIST - 1, 10:33].copy()
+    # positions: integrate the velocity profile around the last history frame
+    steps = np.concatenate([[0.0], decay[1:]])                               # displacement of frame k vs k-1
+    cum = np.cumsum(steps) - np.cumsum(steps)[T_HIST - 1]
+    f[..., 10:33] = q0[:, None] + cum[None, :, None] * vq[:, None]
+    f[..., 33:56] = decay[None, :, None] * vq[:, None]
+    f[..., 5:7] = decay[None, :, None] * vxy[:, None]
+    f[..., 4] = decay[None, :] * vyaw
+    f[:, 0, 33:56], f[:, 0, 4:7] = f[:, 1, 33:56], f[:, 1, 4:7]              # first-frame convention
+
+
+def sampling_weights(actions: np.ndarray, onset: np.ndarray, stand_share: float = 0.2,
                      onset_boost: float = 8.0) -> np.ndarray:
     """Per-window sampling weights: every action gets the same total weight (1 / its window
     count, as DART's 1 / duration), "stand" gets ``stand_share`` of the total, and windows at

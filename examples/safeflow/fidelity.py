@@ -125,6 +125,21 @@ def _longest_run(mask: np.ndarray) -> int:
     return best
 
 
+def _longest_landed_flight(up: np.ndarray, max_frames: int = 75) -> int:
+    """Longest run of ``up`` (both soles off the floor) that takes off from and lands on the
+    floor within the motion and lasts at most ``max_frames``: a motion that floats away (root
+    rising with the feet) never lands and is no jump."""
+    best, start = 0, None
+    for t, u in enumerate(up):
+        if u and start is None:
+            start = t
+        elif not u and start is not None:
+            if start > 0 and t - start <= max_frames:
+                best = max(best, t - start)
+            start = None
+    return best
+
+
 # ---- signatures ----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Measures:
@@ -139,7 +154,7 @@ class Measures:
     pelvis_drop: float       # m, start height - lowest height
     pelvis_min: float        # m
     pelvis_rise: float       # m, highest - start height
-    flight_frames: int       # longest run with both soles >= FLIGHT_CLEARANCE
+    flight_frames: int       # longest landed run with both soles >= FLIGHT_CLEARANCE (<= 1.5 s)
     foot_max: float          # m, highest sole
     single_support_s: float  # s, longest run with one sole >= LIFT_CLEARANCE and the other down
     joint_speed: float       # rad/s, mean |dq| over joints and frames
@@ -172,7 +187,7 @@ def measure(joint_pos, root_pos, root_quat_wxyz, fps: float = FPS, soles=None) -
         pelvis_drop=float(z[0] - z.min()),
         pelvis_min=float(z.min()),
         pelvis_rise=float(z.max() - z[0]),
-        flight_frames=_longest_run(up.all(1)),
+        flight_frames=_longest_landed_flight(up.all(1)),
         foot_max=float(soles.max()),
         single_support_s=_longest_run(single) / fps,
         joint_speed=float(np.abs(np.diff(joint_pos, axis=0)).mean() * fps),
@@ -264,7 +279,8 @@ class ActionClassifier:
         p = self.clf.predict_proba(motion_windows(joint_pos, root_pos, root_quat_wxyz, soles)).mean(0)
         return dict(zip(self.classes, p))
 
-    def rank(self, action: str, probs: dict, pool: Sequence[str] = tuple(ACCEPTED)) -> int:
+    @staticmethod
+    def rank(action: str, probs: dict, pool: Sequence[str] = tuple(ACCEPTED)) -> int:
         """1-based rank of a prompt ``action`` among the candidate actions ``pool`` (R-precision
         style; default the ten prompt-set actions, chance top-1 = 10 %), each candidate scored by
         the largest probability among its accepted data classes (:data:`ACCEPTED`)."""

@@ -53,12 +53,36 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=pr
                        clf_top_action=min(ACCEPTED, key=lambda a: clf.rank(a, probs)),
                        JV=rep.joint_limit_violation_rate, SC=rep.self_collision_rate,
                        **{f"JV_{k}": float(np.mean(v)) for k, v in rep.kind_flags.items() if k != "self_collision"},
-                       step_ms=1e3 * float(np.median(lat)), **m.as_dict())
+                       step_ms=1e3 * float(np.median(lat)), **m.as_dict(),
+                       **{f"p_{k}": float(v) for k, v in probs.items()})
             if action == "stand":
                 s10 = stream(gen, e, 500, seed=seed)
                 row["stand_drift_10s"] = float(np.linalg.norm(s10.root_pos[:, :2] - s10.root_pos[0, :2], axis=1).max())
             out.append(row)
         log(f"{variant}: {len(rows)} prompts in {time.time() - t0:.0f} s")
+    return out
+
+
+def rescore(rows: list[dict]) -> list[dict]:
+    """Recompute the signature verdict (and the pooled classifier rank, when the CSV has the
+    ``p_*`` probabilities) of CSV rows with the current rules; returns new dicts."""
+    from .fidelity import ActionClassifier, Measures
+
+    fields = Measures.__dataclass_fields__
+    out = []
+    for r in rows:
+        r = dict(r)
+        m = Measures(**{k: (int(float(r[k])) if k == "flight_frames" else float(r[k])) for k in fields})
+        r["signature"] = int(shows_action(r["action"], m))
+        probs = {k[2:]: float(v) for k, v in r.items() if k.startswith("p_") and v not in ("", None)}
+        if probs:
+            r["clf_rank"] = ActionClassifier.rank(r["action"], probs)
+        for k in ("clf_rank", "JV", "SC", "step_ms", "stand_drift_10s", "JV_position", "JV_velocity", "JV_acceleration"):
+            if k in r and r[k] not in ("", None):
+                r[k] = float(r[k])
+        if r.get("stand_drift_10s") in ("", None):
+            r.pop("stand_drift_10s", None)
+        out.append(r)
     return out
 
 

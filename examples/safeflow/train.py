@@ -70,7 +70,8 @@ def main(argv=None) -> int:
                     help="the first model's recipe: one text token, uniform windows, no synthetic stand, no history noise")
     ap.add_argument("--layers", type=int, default=4)
     ap.add_argument("--synthetic-stand", type=int, default=3000, help="static stand windows added to the data")
-    ap.add_argument("--hist-noise", type=float, default=0.1, help="std of the noise on the flow's history input (normalised units)")
+    ap.add_argument("--hist-noise", type=float, default=0.3,
+                    help="largest std of the history perturbation (normalised units) in VAE and flow training")
     ap.add_argument("--hist-drop", type=float, default=0.1, help="share of flow batches rows with the history dropped")
     ap.add_argument("--text-drop", type=float, default=0.1, help="share of rows with the null text (CFG)")
     ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
@@ -139,9 +140,21 @@ def main(argv=None) -> int:
     fw[4:7] = args.root_weight
     fw = fw / fw.mean()
     hist_l, val_l = [], []
+    noise_scale = torch.ones(56)
+    noise_scale[8:10] = 0.0  # contacts stay binary
+
+    def perturb(hist: torch.Tensor) -> torch.Tensor:
+        """Half the rows get history noise of a random scale in [0, hist_noise] (normalised units):
+        streamed histories are the model's own output, never exactly a training frame; with the
+        true future as target the model learns to steer back (DART's re-encoded rollout target)."""
+        B = hist.shape[0]
+        sc = args.hist_noise * torch.rand(B, 1, 1) * (torch.rand(B, 1, 1) < 0.5)
+        return hist + sc * torch.randn_like(hist) * noise_scale
+
     for step in range(args.vae_steps):
         idx = draw(args.batch)
-        w = fn_tr[idx]
+        w = fn_tr[idx].clone()
+        w[:, :2] = perturb(w[:, :2])
         mu, lv = vae.encode(w)
         z = mu + (0.5 * lv).exp() * torch.randn_like(mu)
         rec = (((vae.decode(w[:, :2], z) - w[:, 2:]) ** 2) * fw).mean()
@@ -206,19 +219,19 @@ def main(argv=None) -> int:
             torch.manual_seed(123)
             return rf_loss(net, zn_va[vidx], fn_va[vidx, :2], vtext, None).item()
 
-    noise_scale = torch.ones(56)
-    noise_scale[8:10] = 0.0  # contacts stay binary
-
     def flow_batch():
         idx = draw(args.batch)
         text = emb[_pick_prompts(pid_tr[idx.numpy()], rng)]
         mask = torch.rand(args.batch) > args.text_drop  # condition dropout for classifier-free guidance
-        hist = fn_tr[idx, :2]
-        # history noise: the streamed history is never exactly a training one, and two exact
-        # frames identify the clip (and so its label) without the text
-        hist = hist + args.hist_noise * torch.randn_like(hist) * noise_scale
+        w = fn_tr[idx].clone()
+        # perturbed history (also breaks the shortcut of two exact frames identifying the clip,
+        # and so its label, without the text); the target latent is re-encoded from
+        # (perturbed history, true future), so the sample steers back to the data
+        w[:, :2] = perturb(w[:, :2])
+        with torch.no_grad():
+            z1 = (vae.encode(w)[0] - model.z_mean) / model.z_std
         hmask = torch.rand(args.batch) > args.hist_drop
-        return rf_loss(model.flow, zn_tr[idx], hist, text, mask, hmask)
+        return rf_loss(model.flow, z1, w[:, :2], text, mask, hmask)
 
     flow_train(model.flow, args.flow_steps, 5e-4, flow_batch, "flow")
 
