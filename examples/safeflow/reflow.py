@@ -38,14 +38,15 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5) -> torch.Tensor:
 
 
 def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, frames: int = 400,
-                       seed: int = 0) -> dict:
+                       seed: int = 0, weights: np.ndarray | None = None) -> dict:
     """Teacher conditions from closed-loop rollouts of ``model``'s current reflow student.
 
     Dataset windows almost never self-collide, so pairs drawn only from them teach the student
     nothing about leaving the slowly drifting, hand-in-pelvis poses its own rollouts reach; these
     histories (the student's visited states, DAgger-style) are where the guided teacher's
     collision barrier acts. ``embeddings`` (P, 384) are training prompts; returns ``n`` rows in
-    the layout of :func:`teacher_pairs`'s ``cond`` with the teacher's CFG 5 -> 3.
+    the layout of :func:`teacher_pairs`'s ``cond`` with the teacher's CFG 5 -> 3. ``weights``
+    (P,) are the prompts' sampling probabilities (default uniform).
     """
     from flowguard.protocols import Segment
 
@@ -56,7 +57,7 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
     rng = np.random.default_rng(seed)
     rows = []
     while len(rows) < n:
-        e = embeddings[rng.integers(len(embeddings))]
+        e = embeddings[rng.choice(len(embeddings), p=weights)]
         seg = stream(gen, e, frames, seed=int(rng.integers(1 << 30)))
         for s in range(2, frames - 8, 8):
             h = Segment(seg.joint_pos[s - 2:s], seg.root_pos[s - 2:s], seg.root_quat_wxyz[s - 2:s], seg.fps)

@@ -77,6 +77,9 @@ def main(argv=None) -> int:
     ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
     ap.add_argument("--student-rollouts", type=int, default=2048,
                     help="teacher conditions from the student's own rollouts, added halfway through reflow")
+    ap.add_argument("--stand-rollout-share", type=float, default=0.3,
+                    help="share of the student rollouts commanded with a stand prompt")
+    ap.add_argument("--student-frames", type=int, default=200, help="frames per student rollout")
     args = ap.parse_args(argv)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
@@ -281,8 +284,14 @@ def main(argv=None) -> int:
         for p in model.parameters():
             p.requires_grad_(False)
         model.eval()
-        train_emb = emb[torch.from_numpy(np.unique(pid_tr[pid_tr >= 0]))].numpy()
-        rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=200, seed=args.seed)
+        ids = np.unique(pid_tr[pid_tr >= 0])
+        train_emb = emb[torch.from_numpy(ids)].numpy()
+        # the stand prompts get a fixed share: "stand" is the fallback, and the student's small
+        # per-step bias integrates into root drift exactly on those long still rollouts
+        stand = np.isin(ids, [win.prompts.index(p) for p in STAND_PROMPTS])
+        pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) / (~stand).sum())
+        rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames, seed=args.seed,
+                                weights=pw / pw.sum())
         rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
         rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1, log=log)
         if args.screen_pairs:
@@ -306,7 +315,8 @@ def main(argv=None) -> int:
                 "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col, "col_buffer": args.col_buffer,
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
-                                                          "text_drop", "root_weight", "student_rollouts", "vae_steps",
+                                                          "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
+                                                          "student_frames", "vae_steps",
                                                           "flow_steps", "reflow_pairs", "reflow_steps")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
