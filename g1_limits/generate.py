@@ -1,6 +1,6 @@
 """Regenerate g1_29dof.toml and allowed_collision_pairs.toml from the G1 URDF.
 
-    python g1_limits/generate.py            # writes next to this script
+    python g1_limits/generate.py            # writes flowguard/robots/g1/ (the package data)
     python g1_limits/generate.py --check    # also prints clip statistics (needs ../shared/motions)
 
 Sources (see README.md): limits from example-robot-data's g1_29dof_rev_1_0.urdf;
@@ -23,6 +23,8 @@ from flowguard.robot import (RobotSpec, adjacent_link_pairs, convex_collision_mo
                              example_robot_data_dir)
 
 HERE = Path(__file__).resolve().parent
+#: Where the data ships: inside the package, so that a wheel install has it.
+PACKAGE_DATA = HERE.parent / "flowguard" / "robots" / "g1"
 
 # Unitree's published 29-DoF default ("knees bent"): unitree_rl_lab G1_29DOF mimic cfg,
 # init_state pos z 0.76; identical in BeyondMimic and mjlab G1 constants.
@@ -77,12 +79,14 @@ def touching_pairs(spec: RobotSpec, qs) -> set[tuple[str, str]]:
 
 
 def fmt(x: float) -> str:
-    return repr(float(np.round(x, 6)))
+    # Full precision (the shortest repr that round-trips): a limit rounded to 6 decimals moved the
+    # wrist limits by 4.4e-7 rad against the URDF, and the screen must be the URDF's.
+    return repr(float(x))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=HERE)
+    ap.add_argument("--out", type=Path, default=PACKAGE_DATA)
     ap.add_argument("--check", action="store_true", help="print clip statistics against the limits")
     args = ap.parse_args(argv)
 
@@ -119,7 +123,7 @@ def main(argv=None) -> int:
             "[[joint]]", f'name = "{n}"',
             f"lower = {fmt(spec.q_min[i])}", f"upper = {fmt(spec.q_max[i])}",
             f"velocity = {fmt(spec.v_max[i])}", f"effort = {fmt(spec.effort_max[i])}",
-            f"acceleration = {float(np.round(spec.a_max[i], 1))!r}",
+            f"acceleration = {fmt(spec.a_max[i])}",
             f"nominal = {fmt(spec.nominal_q[i])}",
             f'motor = "{motor}"', f"armature = {fmt(a)}", "",
         ]
