@@ -140,7 +140,7 @@ def main(argv=None) -> int:
         print("\nheld-out phrasings (signature / classifier top-1 / top-3):\n")
         print(summarise(rows_h))
     try:
-        from flowguard.plots import plot_physics_graphs
+        from examples.safeflow.paper_plots import plot_physics_graphs
 
         out = plot_physics_graphs(series, 50.0, args.png, title=f"'{prompts[0]}', {args.frames} frames")
         print(f"\nfigure: {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}")

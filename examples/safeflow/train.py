@@ -80,6 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stand-rollout-share", type=float, default=0.3,
                     help="share of the student rollouts commanded with a stand prompt")
     ap.add_argument("--student-frames", type=int, default=200, help="frames per student rollout")
+    ap.add_argument("--u0-frac", type=float, default=0.5,
+                    help="share of reflow times at u = 0, the only time the NFE-1 student evaluates")
     args = ap.parse_args(argv)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
@@ -274,7 +276,8 @@ def main(argv=None) -> int:
 
     def reflow_batch():
         i = torch.randint(len(pairs["z0"]), (args.batch,))
-        return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i])
+        return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
+                           u0_frac=args.u0_frac)
 
     if args.student_rollouts > 0:
         # DAgger-style against exposure bias: after half the distillation, the guided teacher
@@ -316,13 +319,13 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "vae_steps",
+                                                          "student_frames", "u0_frac", "vae_steps",
                                                           "flow_steps", "reflow_pairs", "reflow_steps")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
     try:
-        from flowguard.plots import plot_safeflow_loss_curves
+        from .paper_plots import plot_safeflow_loss_curves
 
         plot_safeflow_loss_curves(curves, args.out / "loss_curves.png")
     except ImportError as exc:
