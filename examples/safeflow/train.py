@@ -51,9 +51,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="a few hundred steps per stage (smoke test)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (1 is faster on a busy machine)")
     ap.add_argument("--vae-steps", type=int, default=2500)
-    ap.add_argument("--flow-steps", type=int, default=5000)
+    ap.add_argument("--flow-steps", type=int, default=4000)
     ap.add_argument("--reflow-pairs", type=int, default=8192)
-    ap.add_argument("--reflow-steps", type=int, default=2500)
+    ap.add_argument("--reflow-steps", type=int, default=2000)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", type=Path, default=None,
@@ -68,19 +68,19 @@ def main(argv=None) -> int:
                     help="distil only teacher samples that pass flowguard.KinematicScreen (limits + spheres)")
     ap.add_argument("--legacy", action="store_true",
                     help="the first model's recipe: one text token, uniform windows, no synthetic stand, no history noise")
-    ap.add_argument("--layers", type=int, default=4)
-    ap.add_argument("--synthetic-stand", type=int, default=3000, help="static stand windows added to the data")
+    ap.add_argument("--layers", type=int, default=3)
+    ap.add_argument("--synthetic-stand", type=int, default=6000, help="static stand windows added to the data")
     ap.add_argument("--hist-noise", type=float, default=0.3,
                     help="largest std of the history perturbation (normalised units) in VAE and flow training")
     ap.add_argument("--hist-drop", type=float, default=0.1, help="share of flow batches rows with the history dropped")
     ap.add_argument("--text-drop", type=float, default=0.1, help="share of rows with the null text (CFG)")
     ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
-    ap.add_argument("--student-rollouts", type=int, default=2048,
+    ap.add_argument("--student-rollouts", type=int, default=4096,
                     help="teacher conditions from the student's own rollouts, added halfway through reflow")
     ap.add_argument("--stand-rollout-share", type=float, default=0.3,
                     help="share of the student rollouts commanded with a stand prompt")
-    ap.add_argument("--student-frames", type=int, default=200, help="frames per student rollout")
-    ap.add_argument("--u0-frac", type=float, default=0.5,
+    ap.add_argument("--student-frames", type=int, default=500, help="frames per student rollout")
+    ap.add_argument("--u0-frac", type=float, default=0.9,
                     help="share of reflow times at u = 0, the only time the NFE-1 student evaluates")
     args = ap.parse_args(argv)
     if args.quick:
