@@ -31,6 +31,11 @@ def _save(fig, path, dpi: int) -> Path:
     return path
 
 
+# Public names of the two helpers above, for figures made outside the library (examples/).
+pyplot = _pyplot
+save_figure = _save
+
+
 # --- Stage 1 (semantic gate) -------------------------------------------------
 def plot_score_distributions(scores_by_set, thresholds, path, title="Stage 1 scores") -> Path:
     """Histogram of d^2 per prompt set with vertical lines at each threshold.

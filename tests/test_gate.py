@@ -18,22 +18,7 @@ from flowguard.protocols import Segment
 from flowguard.semantic import MahalanobisScorer
 from flowguard.testing import ToyFlowGenerator
 
-DIM = 16
-ID_PROMPTS = ["walk forward", "squat down", "stand", "wave", "turn left"]
-OOD_PROMPT = "do a double backflip"
-
-
-class TableEncoder:
-    """A deterministic encoder over a fixed prompt table (faults are table entries)."""
-
-    name = "test-table"
-    dim = DIM
-
-    def __init__(self, table):
-        self.table = table
-
-    def encode(self, prompts):
-        return np.stack([self.table[p] for p in prompts]).astype(np.float32)
+from gate_parts import DIM, ID_PROMPTS, OOD_PROMPT, TableEncoder  # noqa: E402  (shared with the fail-closed tests)
 
 
 @pytest.fixture(scope="module")

@@ -171,7 +171,9 @@ def stand_pose(clips: list) -> StandPose:
         while n < len(quiet) and quiet[n]:
             n += 1
         if n:
-            q.append(c.joint_pos[:n]); h.append(c.root_pos[:n, 2]); rp.append(quat_to_euler_zyx(c.root_quat[:n])[:, :2])
+            q.append(c.joint_pos[:n])
+            h.append(c.root_pos[:n, 2])
+            rp.append(quat_to_euler_zyx(c.root_quat[:n])[:, :2])
     q, h, rp = np.concatenate(q), np.concatenate(h), np.concatenate(rp)
     return StandPose(np.median(q, 0), float(np.median(h)), float(np.median(rp[:, 0])), float(np.median(rp[:, 1])))
 
@@ -209,7 +211,8 @@ def _blend_stand_windows(clips: list, pose: StandPose, kin, n: int, rng) -> np.n
     for c in clips:
         m = _edge_runs(quiet_frames(c))
         if m.any():
-            quiet_q.append(c.joint_pos[m]); quiet_h.append(c.root_pos[m, 2])
+            quiet_q.append(c.joint_pos[m])
+            quiet_h.append(c.root_pos[m, 2])
             quiet_rp.append(quat_to_euler_zyx(c.root_quat[m])[:, :2])
     quiet_q, quiet_h, quiet_rp = np.concatenate(quiet_q), np.concatenate(quiet_h), np.concatenate(quiet_rp)
     half = n // 2

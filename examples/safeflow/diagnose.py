@@ -83,8 +83,10 @@ def main(argv=None) -> int:
     for c in np.unique(win.clip_ids):
         rows = np.where(win.clip_ids == c)[0]
         cut = int(0.7 * len(rows))
-        Xtr.append(H[rows[:cut]]); ytr.append(win.clip_ids[rows[:cut]])
-        Xte.append(H[rows[cut + 10:]]); yte.append(win.clip_ids[rows[cut + 10:]])
+        Xtr.append(H[rows[:cut]])
+        ytr.append(win.clip_ids[rows[:cut]])
+        Xte.append(H[rows[cut + 10:]])
+        yte.append(win.clip_ids[rows[cut + 10:]])
     Xtr, Xte = torch.cat(Xtr), torch.cat(Xte)
     ytr, yte = np.concatenate(ytr), np.concatenate(yte)
     nn_ = torch.cdist(Xte, Xtr).argmin(1).numpy()

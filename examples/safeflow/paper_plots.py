@@ -13,25 +13,7 @@ from pathlib import Path
 
 
 
-def _pyplot():
-    from flowguard.errors import require
-
-    mpl = require("matplotlib", "plot")
-    mpl.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path, dpi: int) -> Path:
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return path
+from flowguard.plots import pyplot as _pyplot, save_figure as _save  # noqa: E402  (the library's figure helpers)
 
 def plot_safeflow_loss_curves(curves, path, title="SafeFlow training") -> Path:
     """One panel per stage: training loss (thin) and validation loss (dots), log scale.

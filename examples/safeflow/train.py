@@ -184,7 +184,6 @@ def main(argv=None) -> int:
             model.z_mean.copy_(mu_all[torch.from_numpy(tr)].mean(0))
             model.z_std.copy_(mu_all[torch.from_numpy(tr)].std(0).clamp_min(1e-3))
     zn = (mu_all - model.z_mean) / model.z_std
-    zn_tr = zn[torch.from_numpy(tr)]
     zn_va = zn[torch.from_numpy(~tr)]
     pid_va = win.prompt_ids[~tr]
 
