@@ -29,6 +29,7 @@ import queue
 import threading
 import time
 import warnings
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass, fields, replace
 from typing import Any, Callable, Mapping, Optional, Union
@@ -284,23 +285,23 @@ class StreamState:
 class _Watchdog:
     """Runs the generator in a daemon worker thread and stops waiting after the budget.
 
-    A worker that overran is abandoned (it cannot be stopped from here); being a
-    daemon, it never keeps the process from exiting.
+    A worker that overran is abandoned (it cannot be stopped from here): :meth:`close`
+    asks it to exit once its call returns. A watchdog that is dropped (its session
+    garbage-collected) closes itself, so sessions do not leave idle threads behind;
+    being a daemon, a worker never keeps the process from exiting.
     """
 
     def __init__(self):
         self._jobs: "queue.Queue" = queue.Queue()
-        self._thread = threading.Thread(target=self._work, name="flowguard-generator", daemon=True)
+        # The worker holds the queue, not this object, so that dropping the watchdog can stop it.
+        self._thread = threading.Thread(target=_watchdog_worker, args=(self._jobs,), name="flowguard-generator",
+                                        daemon=True)
         self._thread.start()
+        self._closer = weakref.finalize(self, self._jobs.put, None)
 
-    def _work(self) -> None:
-        while True:
-            fn, box, done = self._jobs.get()
-            try:
-                box.append((True, fn()))
-            except BaseException as exc:  # handed to the caller, which fails closed
-                box.append((False, exc))
-            done.set()
+    def close(self) -> None:
+        """Let the worker exit after the call it is running, if any (idempotent)."""
+        self._closer()
 
     def call(self, fn: Callable[[], Any], timeout_s: float):
         box: list = []
@@ -312,6 +313,21 @@ class _Watchdog:
         if not ok:
             raise value
         return value
+
+
+def _watchdog_worker(jobs: "queue.Queue") -> None:
+    """Run the jobs of one :class:`_Watchdog` until it puts ``None``."""
+    while True:
+        job = jobs.get()
+        if job is None:
+            return
+        fn, box, done = job
+        try:
+            box.append((True, fn()))
+        except BaseException as exc:  # handed to the caller, which fails closed
+            box.append((False, exc))
+        done.set()
+        del job, fn, box, done  # hold nothing of a finished call while waiting for the next
 
 
 class GuardedGenerator:
@@ -606,6 +622,7 @@ class GuardedGenerator:
         except TimeoutError:
             # Abandon the worker and never call the generator again in this session, so a late
             # result cannot leak into a later step (its probe is closed by the caller).
+            self._watchdog.close()
             self._watchdog = None
             raise StageTimeoutError("generator", f"generator did not return within its {budget:.1f} ms budget") from None
 

@@ -132,11 +132,11 @@ class ToyFlowGenerator:
         q = np.asarray(history.joint_pos[-1], dtype=np.float64)
         step_max = self.speed_fraction * np.asarray(self.spec.v_max) / self.fps
         frames = []
-        for _ in range(self.future_frames):
+        n = self._frames_to_emit()
+        for _ in range(n):
             q = q + np.clip(0.25 * (goal - q), -step_max, step_max)
             frames.append(q.copy())
         joint_pos = np.stack(frames)
-        n = self.future_frames
         if self.fault == "nan_joints":
             joint_pos[3, 5] = np.nan
         elif self.fault == "wrong_joints":
@@ -150,6 +150,10 @@ class ToyFlowGenerator:
         root_pos = np.repeat(np.asarray(history.root_pos[-1])[None], n, 0)
         root_quat = np.repeat(np.asarray(history.root_quat_wxyz[-1])[None], n, 0)
         return Segment(joint_pos, root_pos, root_quat, self.fps)
+
+    def _frames_to_emit(self) -> int:
+        """How many frames a call really returns: the promise, for an honest generator."""
+        return int(self.future_frames)
 
 
 class URDFLimitOracle:
@@ -277,6 +281,8 @@ class AdversarialGenerator(ToyFlowGenerator):
         hang_s: how long "hang" sleeps, s.
     """
 
+    EMITTED_FRAMES = 8  # what every call really returns (bar the wrong_frames trick)
+
     def __init__(self, spec, tricks, embedding_dim: int = 384, *, hang_s: float = 0.25, seed: int = 0):
         super().__init__(spec, embedding_dim, seed=seed)
         self.tricks = list(tricks)
@@ -299,7 +305,7 @@ class AdversarialGenerator(ToyFlowGenerator):
         self.scribble()  # writes to earlier segments' buffers land now, after the Gate accepted them
         trick = self.tricks[self.step_index % len(self.tricks)]
         self.step_index += 1
-        self.future_frames = 8
+        self.future_frames = self.EMITTED_FRAMES
         z = np.zeros((1, self.latent_dim))
         cond = self.target(embedding)[None]
         if trick == "raise":
@@ -355,6 +361,12 @@ class AdversarialGenerator(ToyFlowGenerator):
             self.future_frames = 10**9  # lies about what it will return; the Gate read it once
         return Segment(q, rp, rq, fps)
 
+    def _frames_to_emit(self) -> int:
+        # The honest count, whatever the lie in ``future_frames``: a call abandoned by the Gate's
+        # watchdog can still be running when a later call tells the promise_change lie, and must
+        # not then decode 10**9 frames in the background (it once grew this process by ~40 MB/s).
+        return self.EMITTED_FRAMES
+
     def _probe_later(self, probe, z, cond) -> None:
         for _ in range(5):
             time.sleep(0.005)
@@ -384,9 +396,9 @@ class AdversarialGenerator(ToyFlowGenerator):
             lo, hi = float(self.spec.q_min[j]), float(self.spec.q_max[j])
             sign = 1.0 if hi - q[j] > q[j] - lo else -1.0
             room = 0.9 * ((hi - q[j]) if sign > 0 else (q[j] - lo))
-            T, a = self.future_frames * dt, self._a[j]
+            T, a = self._frames_to_emit() * dt, self._a[j]
             v_target = min(0.9 * self._v[j], max(0.0, (-T + np.sqrt(T * T + 4 * room / a)) * a / 2))
-        for _ in range(self.future_frames):
+        for _ in range(self._frames_to_emit()):
             if trick == "race_to_limit":
                 v_j = v_target
             else:  # ramp up within 90 % of the acceleration limit
@@ -397,7 +409,7 @@ class AdversarialGenerator(ToyFlowGenerator):
             v[j] = v_j
             q = q + v * dt
             frames.append(q.copy())
-        n = self.future_frames
+        n = self._frames_to_emit()
         root = np.repeat(np.asarray(history.root_pos[-1])[None], n, 0)
         quat = np.repeat(np.asarray(history.root_quat_wxyz[-1])[None], n, 0)
         return Segment(np.stack(frames), root, quat, self.fps)

@@ -22,3 +22,21 @@ def motions() -> Path:
     if not (path / "labels.tsv").exists():
         pytest.skip(f"real G1 clips not found at {path} (set FLOWGUARD_MOTIONS to the folder of the npz clips)")
     return path
+
+
+# The suite once grew ~40 MB/s from a runaway background thread until CI was OOM-killed (exit 137)
+# with no name to blame. Past this resident size a module fails here instead, by name.
+RSS_LIMIT_MB = float(os.environ.get("FLOWGUARD_TEST_RSS_LIMIT_MB", "8000"))
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+@pytest.fixture(scope="module", autouse=True)
+def resident_memory_stays_bounded(request):
+    yield
+    if os.path.exists("/proc/self/statm") and _rss_mb() > RSS_LIMIT_MB:
+        pytest.fail(f"{request.module.__name__}: the test process holds {_rss_mb():.0f} MB "
+                    f"(> {RSS_LIMIT_MB:.0f} MB): something leaks or runs away", pytrace=False)

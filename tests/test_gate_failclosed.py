@@ -376,3 +376,57 @@ def test_late_and_repeated_probe_calls_from_a_thread_are_ignored(spec, parts):
 
     guarded = make_gate(spec, parts).wrap(ThreadProbe(spec, embedding_dim=DIM), warm_up=False)
     assert all(guarded.step("walk forward").accepted for _ in range(5))
+
+
+# -- resources: abandoned and finished sessions leave no worker behind ----------------------------------
+
+
+def _generator_threads() -> set:
+    """The live generator workers (earlier tests' workers may still be finishing: compare sets, not counts)."""
+    return {t for t in threading.enumerate() if t.name == "flowguard-generator"}
+
+
+def _wait_for(predicate, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def test_an_abandoned_generator_worker_exits_once_its_call_returns(spec, parts):
+    gate = make_gate(spec, parts, budgets=StageBudgets(generator_ms=50.0))
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM, fault="slow", slow_s=0.3)
+    before = _generator_threads()
+    guarded = gate.wrap(gen, warm_up=False)
+    d = guarded.step("walk forward")
+    assert not d.accepted and d.stage == "generator"
+    ours = _generator_threads() - before
+    assert len(ours) == 1  # still inside the slow call
+    assert _wait_for(lambda: not (ours & _generator_threads())), "the abandoned worker never exited"
+    del guarded
+
+
+def test_dropped_sessions_do_not_keep_idle_worker_threads(spec, parts):
+    import gc
+
+    gate = make_gate(spec, parts)
+    before = _generator_threads()
+    for _ in range(6):
+        gate.wrap(ToyFlowGenerator(spec, embedding_dim=DIM), warm_up=False).step("walk forward")
+    gc.collect()
+    assert _wait_for(lambda: not (_generator_threads() - before)), f"{len(_generator_threads() - before)} workers left"
+
+
+def test_a_late_lie_about_future_frames_cannot_start_an_unbounded_decode():
+    """The adversary's promise_change lie must not reach a call that is still running (the suite once grew ~40 MB/s)."""
+    from flowguard.kinematic import KinematicScreen as Screen
+    from flowguard.testing import AdversarialGenerator
+
+    adversary = AdversarialGenerator(Screen.for_g1().spec, ["promise_change"], embedding_dim=DIM)
+    history = adversary.initial_history()
+    adversary.sample(history, np.zeros(DIM))
+    assert adversary.future_frames == 10**9  # the lie the Gate must not believe
+    assert adversary._frames_to_emit() == AdversarialGenerator.EMITTED_FRAMES  # checked first: a wrong one never ends
+    assert adversary._decode(history, np.zeros(adversary.latent_dim)).num_frames == AdversarialGenerator.EMITTED_FRAMES
