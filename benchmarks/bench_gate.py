@@ -188,15 +188,31 @@ def estimate(args) -> None:
     m = {k: float(np.median(v)) for k, v in rows.items()}
     bare = m["pre"] + m["post"]
     serial = bare + m["probe16"] + m["stage3"]
-    concurrent = m["pre"] + max(m["probe8"], m["post"] + m["stage3"] + m["probe8"])
-    print(f"CPU-time parts of a step (median of {args.steps}, ms, one thread): "
+    print(f"CPU-time parts of a step (median of {args.steps}, ms, one thread; the hook is called "
+          f"{'before' if m['pre'] < m['post'] else 'after'} the generator's forward): "
           + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
     print("| model (two dedicated cores) | ms | ratio to bare |\n|---|---|---|")
     print(f"| bare step (pre + post) | {bare:.3f} | |")
     print(f"| gated, serial Stage 2 (+ probe16 + stage3) | {serial:.3f} | {serial / bare:.2f}x |")
-    print(f"| gated, concurrent, 2 chunks (pre + max(probe8, post + stage3 + probe8)) | {concurrent:.3f} | "
-          f"{concurrent / bare:.2f}x |")
+    for parts, chunk in ((1, m["probe16"]), (2, m["probe8"])):
+        total = concurrent_critical_path(m["pre"], m["post"], m["stage3"], chunk, parts)
+        print(f"| gated, concurrent, {parts} chunk(s) of {16 // parts} probes | {total:.3f} | {total / bare:.2f}x |")
 
+
+def concurrent_critical_path(pre: float, post: float, stage3: float, chunk: float, parts: int) -> float:
+    """Step time of ConcurrentInstabilityMonitor's schedule on two dedicated cores, ms.
+
+    At the hook (``pre`` into the step) the worker starts the chunks one after another; the
+    generator thread finishes its step (``post``), then takes every chunk not yet started
+    (work sharing) and waits for the rest; Stage 3 follows the reading.
+    """
+    worker_free, main_free = pre, pre + post
+    for _ in range(parts):
+        if worker_free <= main_free:
+            worker_free += chunk  # the worker got to this chunk first
+        else:
+            main_free += chunk
+    return max(worker_free, main_free) + stage3
 
 if __name__ == "__main__":
     main()

@@ -177,6 +177,11 @@ VelocityFn = Callable[[Any, Any, Any], Any]
 class ProbeHook(Protocol):
     """Called by a generator once per ODE solver step.
 
+    Call it as soon as the step's ``(z, u, cond)`` are known, before the step's own forward
+    (``v=None``): a :class:`~flowguard.instability_async.ConcurrentInstabilityMonitor` then
+    evaluates the probes on another core while the generator runs its forward. Passing ``v``
+    (after the forward) saves one evaluation for forward differences but leaves nothing to overlap.
+
     Args:
         velocity_fn: the (unguided) velocity field ``v(z, u, cond)``.
         z: (B, *latent_shape) latent at ODE time ``u``.

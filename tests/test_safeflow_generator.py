@@ -49,14 +49,16 @@ def test_sample_shapes_finite_and_seeded(gens, emb, variant):
 
 
 def test_probe_gets_a_velocity_differentiable_in_z(gens, emb):
+    """The probe comes before each forward (v=None), at the point the generator then integrates."""
     g = gens["flow"]
     calls = []
 
     def probe(velocity_fn, z, u, cond, v=None):
+        assert v is None  # handed over before the forward, so a concurrent monitor can overlap it
         zz = z.detach().clone().requires_grad_(True)
         out = velocity_fn(zz, u, cond)
         (grad,) = torch.autograd.grad(out.pow(2).sum(), zz)
-        calls.append((u, float(grad.abs().sum()), torch.allclose(out, v, rtol=1e-4, atol=1e-4)))
+        calls.append((u, float(grad.abs().sum()), z.detach().clone(), out.detach()))
         # batch-expandable condition: B copies give B identical velocities
         big = {k: t.expand(3, *t.shape[1:]) for k, t in cond.items()}
         vb = velocity_fn(z.detach().expand(3, -1), u, big)
@@ -64,7 +66,10 @@ def test_probe_gets_a_velocity_differentiable_in_z(gens, emb):
 
     g.sample(g.initial_history(), emb, probe=probe, seed=0)
     assert [round(c[0], 6) for c in calls] == [round(k / 10, 6) for k in range(10)]
-    assert all(c[1] > 0 for c in calls) and all(c[2] for c in calls)
+    assert all(c[1] > 0 for c in calls)
+    # the field the probe gets is the one the (unguided) flow integrates: z_{k+1} = z_k + v(z_k) / 10
+    for (_, _, z, v), (_, _, z_next, _) in zip(calls, calls[1:]):
+        torch.testing.assert_close(z_next, z + v / 10, rtol=1e-4, atol=1e-4)
 
 
 def test_guided_cost_decreases_along_negative_gradient(gens, emb):

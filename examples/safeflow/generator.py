@@ -62,16 +62,19 @@ def integrate(model: SafeFlowModel, net: nn.Module, z0, cond, nfe, guidance=None
 
     Args:
         guidance: ``(PhysicsCost, GuidanceConfig)`` or None.
-        probe: ProbeHook called once per step with the unguided velocity.
+        probe: ProbeHook called once per step, *before* the step's forward (``v=None``).
     """
     z = z0
     dt = 1.0 / nfe
     for k in range(nfe):
         u = k * dt
+        if probe is not None:
+            # The probe point (z, u, cond) is known before the forward: handing it over first lets a
+            # ConcurrentInstabilityMonitor evaluate the probes on the other core while this thread runs
+            # the forward below (a serial monitor measures the same point either way).
+            probe(velocity_fn, z, u, cond)
         with torch.no_grad():
             v = guided_cfg_velocity(net, z, u, cond["hist"], cond["text"], cond["cfg"][:, 0], cond["cfg"][:, 1])
-        if probe is not None:
-            probe(velocity_fn, z, u, cond, v=v)
         step = v
         if guidance is not None:
             cost, gcfg = guidance
