@@ -28,7 +28,7 @@ _LAZY = {
     "KinematicStage": "flowguard.protocols",
     "RobotSpec": "flowguard.robot",
     "Gate": "flowguard.gate",
-    "GuardedGenerator": "flowguard.gate",
+    "GuardedGenerator": "flowguard.session",
     "Decision": "flowguard.decision",
     "Segment": "flowguard.protocols",
     "MotionGenerator": "flowguard.protocols",

@@ -57,7 +57,7 @@ class GateProducer:
     """A thread that steps a guarded generator and fills a bounded queue.
 
     Args:
-        guarded: a :class:`~flowguard.gate.GuardedGenerator` (its state is only
+        guarded: a :class:`~flowguard.session.GuardedGenerator` (its state is only
             touched from the producer thread).
         script: ``[(start_s, prompt), ...]``, read on the loop clock at each step's start.
         clock: the loop's clock (``now()``, ``virtual``).

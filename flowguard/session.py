@@ -1,0 +1,510 @@
+"""One streaming session behind the Gate: :class:`GuardedGenerator` and its :class:`StreamState`.
+
+A step runs Stage 1 on the prompt, the generator under its watchdog with this call's
+Stage 2 probe, Stage 3 on the segment against the executed history, and on any
+rejection or fault the fallback ladder (docs/gate.md). The Gate (:mod:`flowguard.gate`)
+holds the stages and their settings; a session holds the executed history.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Callable, Optional
+
+import numpy as np
+
+from .decision import Decision
+from .errors import ConfigError, FlowguardError, StageTimeoutError
+from .protocols import Segment, StageResult, as_fps, has_velocity_field, same_fps
+from .stages import _describe, _ms, instability_result, kinematic_result, semantic_result
+from .watchdog import GeneratorWatchdog
+
+if TYPE_CHECKING:
+    from .gate import Gate
+
+
+class _Rejection(Exception):
+    """Internal: a stage said no; carries its StageResult."""
+
+    def __init__(self, result: StageResult):
+        super().__init__(result.reason)
+        self.result = result
+
+
+@dataclass(frozen=True)
+class StreamState:
+    """Where a streaming session stands between two steps.
+
+    Attributes:
+        history: the executed frames the next step continues from (at least the
+            generator's ``history_frames`` and two frames for Stage 3's
+            differences across the boundary).
+        step: index of the next step.
+        time_s: session time, s (executed frames / fps).
+        awaiting: the prompt that was rejected, while the Gate runs the fallback
+            command instead of it; None otherwise.
+        retry_in: with ``after_rejection = "retry"`` after a non-semantic
+            rejection, the fallback-command steps left before ``awaiting`` is
+            tried again; None while awaiting a new command.
+    """
+
+    history: Segment
+    step: int = 0
+    time_s: float = 0.0
+    awaiting: Optional[str] = None
+    retry_in: Optional[int] = None
+
+
+class GuardedGenerator:
+    """A generator wrapped by a :class:`Gate`: one streaming session.
+
+    Args:
+        gate: the Gate.
+        generator: the generator to guard.
+        history: the starting frames (at the generator's fps); by default
+            ``generator.initial_history()`` when it has one, else the nominal pose
+            held for two frames.
+        seed: base seed; step ``k`` samples with ``seed + k`` (reproducible).
+        log: an optional :class:`~flowguard.decision_log.DecisionLog`.
+        warm_up: run one discarded generation with the fallback command at
+            construction, so that lazy initialisation (model kernels, Stage 2's
+            ``method="auto"`` calibration) does not land inside the first
+            real-time step.
+
+    Attributes:
+        monitor: this session's own Stage 2 monitor (None without Stage 2).
+        budgets: the Gate's budgets with the generator default filled in.
+    """
+
+    def __init__(self, gate: Gate, generator, *, history: Optional[Segment] = None, seed: int = 0, log=None,
+                 warm_up: bool = True):
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ConfigError(f"seed must be an int >= 0; got {seed!r}")
+        self.gate = gate
+        self.generator = generator
+        self.seed = int(seed)
+        self.log = log
+        self._check_compatible()
+        # Read once: a generator that changes its promises mid-session cannot move the checks.
+        self.history_frames = int(generator.history_frames)
+        self.future_frames = int(generator.future_frames)
+        self.fps = float(generator.fps)
+        self.budgets = gate.budgets.for_generator(generator)
+        self.monitor = gate.instability.fresh() if gate.instability is not None else None
+        self._embeddings: "OrderedDict[str, np.ndarray]" = OrderedDict()
+        self._watchdog: Optional[GeneratorWatchdog] = None
+        self._generator_ok = True
+        self.state = StreamState(history=self._checked_history(history))
+        # The fallback command must be ready before the session starts (this also loads the encoder).
+        self._embed(self.gate.fallback.prompt)
+        if warm_up:
+            self.warm_up()
+
+    # -- set-up ------------------------------------------------------------------------------
+    def _check_compatible(self) -> None:
+        spec = self.gate.kinematic.spec
+        names = list(getattr(self.generator, "joint_names", []))
+        if names != list(spec.joint_names):
+            raise ConfigError(
+                f"generator joint_names ({len(names)} joints) do not match the robot of the kinematic screen "
+                f"({len(spec.joint_names)} joints); reorder the generator's output to the URDF order"
+            )
+        for attr in ("history_frames", "future_frames", "fps"):
+            if not hasattr(self.generator, attr):
+                raise ConfigError(f"generator lacks {attr!r}: see flowguard.protocols.MotionGenerator")
+        for attr, lower in (("history_frames", 0), ("future_frames", 1)):
+            value = getattr(self.generator, attr)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lower:
+                raise ConfigError(f"generator {attr} must be an int >= {lower}; got {value!r}")
+        try:
+            as_fps(self.generator.fps, "generator fps")
+        except FlowguardError as exc:
+            raise ConfigError(str(exc)) from exc
+        dim = getattr(self.generator, "embedding_dim", None)
+        if dim is not None and int(dim) != int(self.gate.encoder.dim):
+            raise ConfigError(f"generator expects {dim}-d embeddings but the encoder {self.gate.encoder.name!r} gives {self.gate.encoder.dim}-d")
+        if self.gate.instability is not None and not has_velocity_field(self.generator):
+            raise ConfigError("Stage 2 is enabled but the generator has no velocity(z, u, cond); disable Stage 2 for it explicitly")
+
+    def _checked_history(self, history: Optional[Segment]) -> Segment:
+        if history is None:
+            make = getattr(self.generator, "initial_history", None)
+            if callable(make):
+                history = make()
+            else:
+                fb = self.gate.fallback
+                history = Segment.hold(fb.nominal_q, [0.0, 0.0, fb.nominal_root_height], [1.0, 0.0, 0.0, 0.0], 2,
+                                       self.fps)
+        if not isinstance(history, Segment) or history.num_frames == 0 or not history.is_finite():
+            raise ConfigError("the starting history must be a finite flowguard Segment with at least one frame")
+        if not same_fps(history.fps, self.fps):
+            raise ConfigError(f"the starting history runs at {history.fps} fps; the generator at {self.fps}")
+        history = Segment(history.joint_pos, history.root_pos, history.root_quat_wxyz, self.fps)
+        if history.num_joints != len(self.gate.kinematic.spec.joint_names):
+            raise ConfigError(f"the starting history has {history.num_joints} joints; the robot "
+                              f"{len(self.gate.kinematic.spec.joint_names)}")
+        return history
+
+    def warm_up(self) -> None:
+        """One discarded generation (fallback command, starting history), probed by Stage 2.
+
+        Nothing is executed or logged and the session state is unchanged. A
+        failure here is only a warning: every real step is still gated.
+        """
+        monitor = self.monitor
+        history = self.state.history.tail(self.history_frames)
+        try:
+            probe = monitor.begin_step() if monitor is not None else None
+            self.generator.sample(history, self._embed(self.gate.fallback.prompt), probe=probe, seed=self.seed)
+        except Exception as exc:  # the real steps will reject whatever broke here
+            warnings.warn(f"flowguard: generator warm-up failed ({_describe(exc)})", RuntimeWarning, stacklevel=2)
+        finally:
+            if monitor is not None:
+                monitor.reset()
+
+    def reset(self, history: Optional[Segment] = None) -> None:
+        """Start a new session: new history, this session's monitor reset, the generator trusted again."""
+        if not self._generator_ok and self.gate.instability is not None:
+            # An abandoned call may still be inside the old monitor: start from a fresh one.
+            self.monitor = self.gate.instability.fresh()
+        elif self.monitor is not None:
+            self.monitor.reset()
+        self._generator_ok = True
+        self.state = StreamState(history=self._checked_history(history))
+
+    # -- one step --------------------------------------------------------------------------------
+    def step(self, prompt: str, state: Optional[StreamState] = None) -> Decision:
+        """Run one step for ``prompt`` and return the decision (never raises for a fault).
+
+        Args:
+            prompt: the user's current command.
+            state: the state to continue from; the guarded generator's own state
+                by default. The new state is stored in ``self.state``.
+        """
+        state = state if state is not None else self.state
+        t_start = time.perf_counter()
+        awaiting = (state.awaiting is not None and prompt == state.awaiting
+                    and not (state.retry_in is not None and state.retry_in <= 0))
+        command = self.gate.fallback.prompt if awaiting else prompt
+        stages: dict = {}
+        rejection: Optional[StageResult] = None
+        try:
+            segment = self._generate(command, state, stages)
+            history = Segment.concat([state.history, segment]).tail(self._keep())
+            decision_kw = dict(accepted=True, stage=None, reason="", executed=segment)
+        except _Rejection as rej:
+            rejection = rej.result
+        except Exception as exc:  # a bug anywhere in the step still fails closed
+            rejection = StageResult("gate", "error", reason=f"unexpected error in the Gate: {_describe(exc)}")
+        if rejection is not None:
+            stages[rejection.stage] = rejection
+            executed, fb_result, kind = self._fallback(state)
+            stages["fallback"] = fb_result
+            try:
+                history = Segment.concat([state.history, executed]).tail(self._keep())
+            except Exception:  # cannot happen (the fallback runs at the history's rate); never crash the loop
+                history = executed.tail(self._keep())
+            decision_kw = dict(
+                accepted=False, stage=rejection.stage, reason=rejection.reason, executed=executed,
+                fallback=kind == "plan", held=kind in ("stop", "hold"), emergency=kind == "emergency",
+            )
+        decision = Decision(
+            step=state.step, time_s=state.time_s, prompt=self._recorded(prompt), command=self._recorded(command),
+            stages=stages, awaiting=awaiting, total_ms=_ms(t_start), **decision_kw,
+        )
+        self.state = self._advance(state, decision, prompt, history)
+        if self.log is not None:
+            self.log.write(decision)
+        return decision
+
+    def _keep(self) -> int:
+        return max(self.history_frames, 2)
+
+    def _recorded(self, prompt) -> str:
+        """The prompt as decisions record it: over-long prompts cut (the record says how long)."""
+        text = prompt if isinstance(prompt, str) else repr(prompt)[:200]
+        cap = self.gate.max_prompt_chars
+        return text if len(text) <= cap else f"{text[:cap]}... ({len(text)} characters)"
+
+    def _advance(self, state: StreamState, decision: Decision, prompt: str, history: Segment) -> StreamState:
+        awaiting, retry_in = state.awaiting, state.retry_in
+        if decision.awaiting:  # a fallback-command step (whether or not it passed) counts towards a retry
+            if retry_in is not None:
+                retry_in -= 1
+        elif decision.accepted:
+            awaiting, retry_in = None, None
+        else:
+            awaiting = prompt
+            retry = self.gate.after_rejection == "retry" and decision.stage != "semantic"
+            retry_in = self.gate.retry_after_steps if retry else None
+        return StreamState(
+            history=history, step=state.step + 1,
+            time_s=state.time_s + decision.executed.num_frames / float(decision.executed.fps),
+            awaiting=awaiting, retry_in=retry_in,
+        )
+
+    def _generate(self, command: str, state: StreamState, stages: dict) -> Segment:
+        embedding = self._stage_semantic(command, stages)
+        segment = self._stage_generator(embedding, state, stages)
+        self._stage_kinematic(segment, state, stages)
+        return segment
+
+    def _stage_semantic(self, command, stages: dict) -> np.ndarray:
+        gate = self.gate
+        t0 = time.perf_counter()
+        if not isinstance(command, str):
+            raise _Rejection(StageResult("semantic", "reject", latency_ms=_ms(t0),
+                                         reason=f"prompt must be a string, got {type(command).__name__}"))
+        if len(command) > gate.max_prompt_chars:
+            raise _Rejection(StageResult("semantic", "reject", latency_ms=_ms(t0),
+                                         reason=f"prompt of {len(command)} characters is over the "
+                                                f"{gate.max_prompt_chars}-character limit"))
+        try:
+            embedding = self._embed(command)
+        except Exception as exc:  # fail closed: any encoder failure is a rejection
+            raise _Rejection(StageResult("semantic", "error", latency_ms=_ms(t0), reason=f"encoder failed: {_describe(exc)}"))
+        if gate.semantic is None:
+            if not np.isfinite(embedding).all():
+                raise _Rejection(StageResult("semantic", "reject", latency_ms=_ms(t0), reason="non-finite text embedding"))
+            stages["semantic"] = StageResult("semantic", "disabled", latency_ms=_ms(t0), reason="Stage 1 disabled by configuration")
+            return embedding
+        result = semantic_result(gate.semantic, embedding)
+        result = replace(result, latency_ms=_ms(t0))
+        if not result.passed:
+            raise _Rejection(result)
+        self._check_budget(result, self.budgets.semantic_ms)
+        stages["semantic"] = result
+        return embedding
+
+    def _embed(self, command: str) -> np.ndarray:
+        cached = self._embeddings.get(command)
+        if cached is not None:
+            self._embeddings.move_to_end(command)
+            return cached
+        out = np.asarray(self.gate.encoder.encode([command]))
+        if out.dtype.kind not in "fiu":
+            raise FlowguardError(f"encoder returned dtype {out.dtype}; expected real numbers")
+        out = out.astype(np.float32)
+        if out.ndim != 2 or out.shape[0] != 1:
+            raise FlowguardError(f"encoder returned shape {out.shape} for one prompt; expected (1, {self.gate.encoder.dim})")
+        embedding = out[0].copy()
+        embedding.setflags(write=False)
+        if np.isfinite(embedding).all() and self.gate.embedding_cache > 0:
+            self._embeddings[command] = embedding
+            while len(self._embeddings) > self.gate.embedding_cache:
+                self._embeddings.popitem(last=False)
+        return embedding
+
+    def _stage_generator(self, embedding: np.ndarray, state: StreamState, stages: dict) -> Segment:
+        monitor = self.monitor
+        if not self._generator_ok:
+            raise _Rejection(StageResult("generator", "error", reason="generator overran its budget earlier and is not trusted until reset()"))
+        history = state.history.tail(self.history_frames)
+        seed = self.seed + state.step
+        probe = monitor.begin_step() if monitor is not None else None
+        t0 = time.perf_counter()
+        try:
+            segment = self._call_generator(history, embedding, probe, seed)
+        except StageTimeoutError as exc:
+            self._generator_ok = False
+            raise _Rejection(StageResult("generator", "timeout", latency_ms=_ms(t0), reason=str(exc)))
+        except Exception as exc:
+            raise _Rejection(StageResult("generator", "error", latency_ms=_ms(t0), reason=f"generator raised {_describe(exc)}"))
+        finally:
+            # Close this call's probe whatever happened: a late call on it is never read.
+            reading = monitor.end_step(probe) if monitor is not None else None
+        total = _ms(t0)
+        probe_ms = 0.0
+        if monitor is not None:
+            result = instability_result(reading, monitor.tau_stab)
+            if not result.passed:
+                raise _Rejection(result)
+            self._check_budget(result, self.budgets.instability_ms)
+            stages["instability"] = result
+            probe_ms = result.latency_ms
+        else:
+            stages["instability"] = StageResult("instability", "disabled", reason="Stage 2 disabled by configuration")
+        gen = StageResult("generator", "pass", latency_ms=max(total - probe_ms, 0.0))
+        self._check_budget(gen, self.budgets.generator_ms)
+        if isinstance(segment, Segment):
+            # A private copy first: every check below, Stage 3 and the tracker see these frames,
+            # whatever the generator does to its own arrays later (views, ring buffers, threads).
+            segment = Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, segment.fps)
+        problem = _segment_problem(segment, self.future_frames, self.gate.kinematic.spec, state.history)
+        if problem:
+            raise _Rejection(replace(gen, status="reject", reason=problem))
+        stages["generator"] = gen
+        # At the stream's exact rate (within FPS_RTOL of it), so joining it to the history cannot fail.
+        return Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, state.history.fps)
+
+    def _call_generator(self, history, embedding, probe, seed) -> Segment:
+        budget = self.budgets.generator_ms
+        if self._watchdog is None:
+            self._watchdog = GeneratorWatchdog()
+        try:
+            return self._watchdog.call(lambda: self.generator.sample(history, embedding, probe=probe, seed=seed),
+                                       budget / 1e3)
+        except TimeoutError:
+            # Abandon the worker and never call the generator again in this session, so a late
+            # result cannot leak into a later step (its probe is closed by the caller).
+            self._watchdog.close()
+            self._watchdog = None
+            raise StageTimeoutError("generator", f"generator did not return within its {budget:.1f} ms budget") from None
+
+    def _stage_kinematic(self, segment: Segment, state: StreamState, stages: dict) -> None:
+        result = kinematic_result(self.gate.kinematic, segment, state.history)
+        if not result.passed:
+            raise _Rejection(result)
+        stuck = self._no_safe_stop(Segment.concat([state.history.tail(2), segment]))
+        if stuck:
+            raise _Rejection(replace(result, status="reject", score=1.0, reason=stuck))
+        self._check_budget(result, self.budgets.kinematic_ms)
+        stages["kinematic"] = result
+
+    def _stop(self, history: Segment, hold_frames: int) -> Segment:
+        """Brake every joint at the full acceleration limits from the end of ``history``, then hold."""
+        q0 = history.joint_pos[-1]
+        v0 = (q0 - history.joint_pos[-2]) * history.fps if history.num_frames >= 2 else np.zeros_like(q0)
+        brake = self.gate.fallback.braking(q0, v0, history.fps, fraction=1.0)
+        rest = brake[-1] if brake.shape[0] else q0
+        joints = np.concatenate([brake, np.repeat(rest[None], hold_frames, 0)])
+        n = joints.shape[0]
+        return Segment(joints, np.repeat(history.root_pos[-1:], n, 0), np.repeat(history.root_quat_wxyz[-1:], n, 0),
+                       history.fps, {"fallback": "stop"})
+
+    def _no_safe_stop(self, history: Segment) -> str:
+        """Why no stop after ``history`` passes Stage 3 ("" when one does).
+
+        A segment is only accepted when the fallback's last resort, braking at the full
+        acceleration limits and holding, passes Stage 3 (limits and self-collision) from
+        the state it ends in; otherwise a fault at the next step would leave nothing safe
+        to run. Two hold frames suffice: the rest of a hold repeats them.
+        """
+        if self.gate.fallback.a_max is None:
+            return ""
+        stop = self._stop(history, 2)
+        screened = kinematic_result(self.gate.kinematic, stop, history.tail(2), "kinematic")
+        if screened.passed:
+            return ""
+        return f"no safe stop from the segment's last state (braking at the full limits: {screened.reason})"
+
+    def _check_budget(self, result: StageResult, budget: Optional[float]) -> None:
+        if budget is not None and not result.latency_ms <= budget:
+            raise _Rejection(replace(result, status="timeout",
+                                     reason=f"{result.stage} took {result.latency_ms:.2f} ms, over its {budget:.2f} ms budget"))
+
+    # -- fallback --------------------------------------------------------------------------------
+    def _fallback(self, state: StreamState):
+        """What runs instead: ``(segment, StageResult, kind)``, kind "plan", "stop", "hold" or "emergency".
+
+        Candidates in order, each screened by Stage 3 against the executed history:
+        the fallback plan (brake at ``limit_fraction`` of the acceleration limits, then
+        the nominal pose), the same braking at the full limits, a braking stop held in
+        place, an instant hold. The first that passes runs. When none does, the
+        full-limit stop runs with ``emergency=True`` (nothing safer exists).
+        """
+        t0 = time.perf_counter()
+        fb = self.gate.fallback
+        history = state.history
+        frames = self.future_frames
+        tried = []
+        first_unsafe: Optional[Segment] = None
+
+        candidates = (
+            ("plan", lambda: fb.plan(history)),
+            ("plan", lambda: fb.plan(history, brake_fraction=1.0)),
+            ("stop", lambda: self._stop(history, frames)),
+            ("hold", lambda: Segment.hold(history.joint_pos[-1], history.root_pos[-1], history.root_quat_wxyz[-1],
+                                          frames, history.fps)),
+        )
+        for kind, make in candidates:
+            try:
+                segment = make()
+            except Exception as exc:
+                tried.append(f"{kind}: {_describe(exc)}")
+                continue
+            screened = kinematic_result(self.gate.kinematic, segment, history, "fallback")
+            if screened.passed:
+                note = "" if not tried else (
+                    f"fallback plan failed Stage 3 ({'; '.join(tried)}); "
+                    + ("holding the last safe frame" if kind == "hold" else
+                       "braking to rest and holding" if kind == "stop" else "braking at the full limits"))
+                return segment, replace(screened, latency_ms=_ms(t0), reason=note), kind
+            tried.append(f"{kind}: {screened.reason}")
+            if first_unsafe is None and kind == "stop":
+                first_unsafe = segment
+        if first_unsafe is None:  # even the stop could not be built (e.g. no finite history): hold
+            first_unsafe = Segment.hold(history.joint_pos[-1], history.root_pos[-1], history.root_quat_wxyz[-1],
+                                        frames, history.fps)
+        return first_unsafe, StageResult("fallback", "error", latency_ms=_ms(t0), reason=(
+            "no fallback passes Stage 3 from the executed state; emergency stop required ("
+            + "; ".join(tried) + ")")), "emergency"
+
+    # -- a session -------------------------------------------------------------------------------
+    def run(self, prompts, seconds: Optional[float] = None, *, steps: Optional[int] = None,
+            callback: Optional[Callable[[Decision], None]] = None) -> list:
+        """A streaming session.
+
+        Args:
+            prompts: the command schedule: a list of ``(start_s, prompt)`` pairs
+                (each prompt holds until the next start), a list of prompts (one
+                per step, the last one repeated), or ``f(step, time_s) -> prompt``.
+            seconds: stop once this much motion has been executed (finite, >= 0).
+            steps: stop after this many steps (one of ``seconds``/``steps`` is needed).
+            callback: called with each decision as it is made.
+
+        Returns:
+            The list of decisions.
+        """
+        if seconds is None and steps is None:
+            raise ConfigError("run() needs seconds= or steps=")
+        if seconds is not None and (isinstance(seconds, bool) or not np.isfinite(seconds) or seconds < 0):
+            raise ConfigError(f"run() seconds must be a finite number >= 0; got {seconds!r}")
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
+            raise ConfigError(f"run() steps must be an int >= 0; got {steps!r}")
+        schedule = _schedule(prompts)
+        decisions = []
+        while (steps is None or len(decisions) < steps) and (seconds is None or self.state.time_s < seconds):
+            decision = self.step(schedule(self.state.step, self.state.time_s))
+            decisions.append(decision)
+            if callback is not None:
+                callback(decision)
+        return decisions
+
+
+def _schedule(prompts) -> Callable[[int, float], str]:
+    if callable(prompts):
+        return prompts
+    items = list(prompts)
+    if not items:
+        raise ConfigError("run() needs at least one prompt")
+    if all(isinstance(p, str) for p in items):
+        return lambda step, t: items[min(step, len(items) - 1)]
+    pairs = sorted((float(t0), str(p)) for t0, p in items)
+
+    def at(step: int, t: float) -> str:
+        current = pairs[0][1]
+        for t0, p in pairs:
+            if t + 1e-9 >= t0:
+                current = p
+        return current
+
+    return at
+
+
+def _segment_problem(segment, future_frames: int, spec, history: Segment) -> str:
+    """Why a generated segment breaks the protocol ("" when it does not)."""
+    if not isinstance(segment, Segment):
+        return f"generator returned {type(segment).__name__}, not a flowguard Segment"
+    if segment.num_joints != len(spec.joint_names):
+        return f"generated segment has {segment.num_joints} joints; the robot has {len(spec.joint_names)}"
+    if segment.num_frames != future_frames:
+        return f"generated segment has {segment.num_frames} frames; the generator promised {future_frames}"
+    if not same_fps(segment.fps, history.fps):
+        return f"generated segment at {segment.fps!r} fps; the stream runs at {history.fps!r} fps"
+    if not segment.is_finite():
+        return "generated segment holds NaN or inf"
+    return ""
