@@ -34,6 +34,11 @@ class MujocoTracker:
         self.gains = Gains(**gains) if gains else None
         self._ref = None
 
+    def make_tracker(self):
+        """The streaming tracker of one rollout (``reset(q0, ground_align)`` / ``step(frame)``);
+        :class:`.onnx_policy.OnnxHarnessTracker` puts an ONNX policy here."""
+        return Tracker(qp_every=self.qp_every, gains=self.gains)
+
     def reset(self, reference) -> None:
         ref = refmod.resample(dict(reference))
         if self.ground_align:
@@ -41,7 +46,7 @@ class MujocoTracker:
         self._frames = [np.concatenate([ref["root_pos"][t], ref["root_quat_wxyz"][t], ref["joint_pos"][t]])
                         for t in range(ref["joint_pos"].shape[0])]
         # A fresh controller per rollout: no warm start or filter state carries over.
-        self._tracker = Tracker(qp_every=self.qp_every, gains=self.gains)
+        self._tracker = self.make_tracker()
         self._tracker.reset(self._frames[0], ground_align=True)
         ref["root_pos"] = ref["root_pos"] + np.array([0.0, 0.0, self._tracker.z_offset])
         self._ref = ref

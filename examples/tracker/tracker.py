@@ -17,6 +17,7 @@ from scipy.spatial import ConvexHull
 from . import reference as refmod
 from . import sim
 from .controller import Gains, Target, WholeBodyQP, low_level_gains
+from .schedule import FlightSchedule, mean_yaw, rotate_frame_z, wrap, yaw_of
 
 PHYSICS_PER_FRAME = 10
 FALL_HEIGHT = 0.3  # m, pelvis height below which the robot has fallen (paper: base height > 0.3 m)
@@ -48,6 +49,8 @@ class TrackerState:
         saturation: fraction of (physics step, joint) samples at the torque limit in this frame.
         qp_failures: QP solves that did not converge in this frame.
         contact: (2,) left/right contact used by the controller at the end of the frame.
+        flight: the reference is in a flight phase on this frame (the robot holds its takeoff
+            stance instead, see :mod:`.schedule`).
     """
 
     q: np.ndarray
@@ -57,6 +60,7 @@ class TrackerState:
     saturation: float
     qp_failures: int
     contact: np.ndarray
+    flight: bool = False
 
 
 class Tracker:
@@ -65,9 +69,12 @@ class Tracker:
     Args:
         qp_every: physics steps between QP solves (1 = 500 Hz QP, 10 = 50 Hz).
         gains: controller gains.
+        flight_hold: during a reference flight phase hold the takeoff stance and re-anchor
+            the reference on the robot's feet (heading and position) at landing (v4);
+            False: v3 behaviour (the airborne reference is tracked with the feet held down).
     """
 
-    def __init__(self, qp_every: int = 2, gains: Gains | None = None):
+    def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True):
         import mujoco
         import pinocchio as pin
 
@@ -75,6 +82,8 @@ class Tracker:
             raise ValueError(f"qp_every must be in [1, {PHYSICS_PER_FRAME}]; got {qp_every}")
         self.mujoco, self.pin = mujoco, pin
         self.qp_every = qp_every
+        self.flight_hold = bool(flight_hold)
+        self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
         self.pin_model = sim.build_pinocchio()
@@ -122,6 +131,10 @@ class Tracker:
         self.tau_ff = np.zeros(29)
         self.plan = None
         self.fallen = False
+        self.schedule.reset()
+        self.yaw_offset = 0.0  # rad, heading added to every reference frame (re-anchoring at landings)
+        self.hold_info = None  # the last reference frame with a foot in contact (the takeoff stance)
+        self.in_flight = False
         return self._state(0.0, 0, np.ones(2, bool))
 
     def step(self, ref_frame) -> TrackerState:
@@ -132,10 +145,12 @@ class Tracker:
         """
         qpos_ref = self._frame_qpos(ref_frame)
         qpos_ref[2] += self.z_offset
-        q_ref = sim.mj_to_pin_q(qpos_ref)
-        info = self._reference_info(q_ref)
+        info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)))
         prev = self.prev_ref or info
         self.prev_ref = info
+        self.in_flight = False
+        if self.flight_hold:
+            info, prev = self._flight_phase(qpos_ref, info, prev)
         self.frame += 1
         m, d = self.mj_model, self.mj_data
         sat = 0
@@ -167,6 +182,38 @@ class Tracker:
         return self._state(sat / (PHYSICS_PER_FRAME * 29), fails, contact)
 
     # -- internals -----------------------------------------------------------
+    def _flight_phase(self, qpos_ref, info, prev):
+        """Reference info to track this frame, given the flight schedule.
+
+        In a reference flight phase the robot keeps the last reference frame that had a
+        foot in contact (its takeoff stance), standing on both feet, at rest: it does not
+        jump. When the reference lands, the reference is re-anchored on the robot: its
+        heading is turned by the difference between the robot's feet and the reference's
+        landing feet, and the xy offset snaps to the landing stance, so that the rest of
+        the clip continues from where and how the robot actually stands.
+        """
+        in_flight, landed = self.schedule.update(info["contact"])
+        if landed:
+            pin, m, d = self.pin, self.pin_model, self.qp.data
+            pin.framesForwardKinematics(m, d, sim.mj_to_pin_q(self.mj_data.qpos))
+            act = mean_yaw([yaw_of(d.oMf[fid].rotation) for fid in self.foot_ids])
+            ref = mean_yaw([yaw_of(f.rotation) for f in info["feet"]])
+            self.yaw_offset = wrap(self.yaw_offset + act - ref)
+            self.prev_ref = None  # no velocity from the heading change itself
+            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)))
+            self.prev_ref = info
+            prev = info
+            self.offset_xy = None
+        if in_flight and self.hold_info is not None:
+            self.in_flight = True
+            h = self.hold_info
+            held = {**h, "v": np.zeros(35), "vcom": np.zeros(3), "vfeet": np.zeros((2, 3)), "contact": np.ones(2, bool)}
+            return held, held
+        if info["contact"].any():
+            self.hold_info = info
+        return info, prev
+
+    # -- helpers -----------------------------------------------------------
     @staticmethod
     def _frame_qpos(frame) -> np.ndarray:
         if isinstance(frame, dict):
@@ -348,7 +395,7 @@ class Tracker:
         d = self.mj_data
         return TrackerState(
             q=d.qpos.copy(), qvel=d.qvel.copy(), frame=self.frame, fallen=bool(self.fallen),
-            saturation=float(sat), qp_failures=int(fails), contact=contact.copy(),
+            saturation=float(sat), qp_failures=int(fails), contact=contact.copy(), flight=bool(self.in_flight),
         )
 
 
