@@ -48,6 +48,8 @@ class MujocoTracker:
         # A fresh controller per rollout: no warm start or filter state carries over.
         self._tracker = self.make_tracker()
         self._tracker.reset(self._frames[0], ground_align=True)
+        if callable(getattr(self._tracker, "set_preview", None)):
+            self._tracker.set_preview(self._frames)  # the harness knows the whole reference: give the preview
         ref["root_pos"] = ref["root_pos"] + np.array([0.0, 0.0, self._tracker.z_offset])
         self._ref = ref
         self._qs, self._sats = [], []

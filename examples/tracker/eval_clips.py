@@ -1,9 +1,12 @@
 """Track every real clip in ../shared/motions and write one CSV row per clip.
 
-    python -m examples.tracker.eval_clips [--motions DIR] [--out clips.csv] [--procs 2] [--only quasi]
+    python -m examples.tracker.eval_clips [--motions DIR] [--out clips.csv] [--procs 2] [--only SUBSET]
 
-Prints a markdown summary (all clips, and the quasi-static subset named in
-:data:`QUASI_STATIC`). At most 2 worker processes (the project's CPU budget).
+Prints a markdown summary (all clips, the quasi-static subset named in
+:data:`QUASI_STATIC`, the dynamic rest, and the held-out dynamic clips of
+``heldout_clips.txt`` separately from the tuning ones), success counts with Wilson 95 %
+intervals. ``--only tuning`` never runs a held-out clip. At most 2 worker processes
+(the project's CPU budget).
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ QUASI_STATIC = (
     "asap_step_forward_forward_level3", "asap_step_forward_forward_level4",
     "asap_APT_level1", "asap_APT_level2", "asap_Bolt_level1", "asap_TigerWoods_level1", "gmt_dance",
 )
-FIELDS = ("clip", "quasi_static", "success", "fall_frame", "frames", "e_mpjpe_mm", "e_gmpjpe_mm",
-          "e_dof_deg", "torque_saturation_rate", "qp_failures", "wall_s")
+FIELDS = ("clip", "quasi_static", "held_out", "success", "fall_frame", "frames", "e_mpjpe_mm", "e_gmpjpe_mm",
+          "e_dof_deg", "torque_saturation_rate", "qp_failures", "flight_frames", "wall_s", "sim_s")
 
 
 def default_motions_dir() -> Path:
@@ -38,32 +41,49 @@ def default_motions_dir() -> Path:
 
 def _one(path: str) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from .heldout import held_out
     from .reference import load_clip
     from .tracker import track
 
     name = Path(path).stem
     try:
-        row = track(load_clip(path)).summary()
+        res = track(load_clip(path))
+        row = res.summary()
+        row.update(flight_frames=res.flight_frames, sim_s=round(len(res.saturation) * 0.02, 2))
     except Exception as e:  # noqa: BLE001 - one bad clip must not stop the table; it is reported
         row = {"success": False, "fall_frame": None, "frames": 0, "error": f"{type(e).__name__}: {e}"}
-    row.update(clip=name, quasi_static=name in QUASI_STATIC)
+    row.update(clip=name, quasi_static=name in QUASI_STATIC, held_out=name in held_out())
     return row
 
 
 def summarize(rows: list[dict]) -> str:
-    """Markdown summary table: success rate and mean errors for all and quasi-static clips."""
+    """Markdown summary: success (Wilson 95 % interval) and mean errors per subset, then totals."""
     import numpy as np
 
-    out = ["| subset | clips | success | mean E_mpjpe (mm) | mean E_gmpjpe (mm) | mean E_dof (deg) | mean sat. rate |",
-           "|---|---|---|---|---|---|---|"]
-    for label, sel in (("all", rows), ("quasi-static", [r for r in rows if r["quasi_static"]]),
-                       ("dynamic", [r for r in rows if not r["quasi_static"]])):
+    from flowguard.metrics import wilson_interval
+
+    def flag(r, k):
+        return str(r.get(k)).lower() == "true"
+
+    out = ["| subset | clips | success | Wilson 95 % | mean E_mpjpe (mm) | mean E_gmpjpe (mm) | mean E_dof (deg) | mean sat. rate |",
+           "|---|---|---|---|---|---|---|---|"]
+    dyn = [r for r in rows if not flag(r, "quasi_static")]
+    subsets = (("all", rows), ("quasi-static", [r for r in rows if flag(r, "quasi_static")]), ("dynamic", dyn),
+               ("dynamic, tuning", [r for r in dyn if not flag(r, "held_out")]),
+               ("dynamic, held-out", [r for r in dyn if flag(r, "held_out")]))
+    for label, sel in subsets:
         if not sel:
             continue
-        f = lambda k: np.nanmean([float(r.get(k) if r.get(k) is not None else np.nan) for r in sel])  # noqa: E731
-        ok = sum(bool(r["success"]) for r in sel)
-        out.append(f"| {label} | {len(sel)} | {ok}/{len(sel)} ({100 * ok / len(sel):.0f}%) | {f('e_mpjpe_mm'):.1f} | "
-                   f"{f('e_gmpjpe_mm'):.1f} | {f('e_dof_deg'):.2f} | {f('torque_saturation_rate'):.4f} |")
+        f = lambda k: np.nanmean([float(r.get(k)) if r.get(k) not in (None, "") else np.nan for r in sel])  # noqa: E731
+        ok = sum(flag(r, "success") for r in sel)
+        lo, hi = wilson_interval(ok, len(sel), 0.95)
+        out.append(f"| {label} | {len(sel)} | {ok}/{len(sel)} ({100 * ok / len(sel):.0f}%) | {100 * lo:.0f}-{100 * hi:.0f} % | "
+                   f"{f('e_mpjpe_mm'):.1f} | {f('e_gmpjpe_mm'):.1f} | {f('e_dof_deg'):.2f} | {f('torque_saturation_rate'):.4f} |")
+    sat = sum(float(r.get("torque_saturation_rate") or 0) > 0 for r in rows)
+    fails = sum(int(float(r.get("qp_failures") or 0)) for r in rows)
+    wall = [float(r["wall_s"]) / float(r["sim_s"]) for r in rows if r.get("wall_s") not in (None, "") and float(r.get("sim_s") or 0) > 0]
+    out.append(f"\nclips with torque saturation: {sat}; QP failures (all clips): {fails}; "
+               f"wall time per simulated s: median {np.median(wall) if wall else float('nan'):.2f}")
     return "\n".join(out)
 
 
@@ -72,14 +92,21 @@ def main(argv=None) -> int:
     ap.add_argument("--motions", type=Path, default=default_motions_dir())
     ap.add_argument("--out", type=Path, default=Path("tracker_clips.csv"))
     ap.add_argument("--procs", type=int, default=2)
-    ap.add_argument("--only", choices=("all", "quasi"), default="all")
+    ap.add_argument("--only", choices=("all", "quasi", "tuning", "heldout"), default="all",
+                    help="tuning: every clip except the held-out ones; heldout: only those")
     args = ap.parse_args(argv)
     if not args.motions.is_dir():
         print(f"motions folder {args.motions} not found; set FLOWGUARD_MOTIONS", file=sys.stderr)
         return 2
     paths = sorted(str(p) for p in args.motions.glob("*.npz"))
+    from .heldout import held_out
+
     if args.only == "quasi":
         paths = [p for p in paths if Path(p).stem in QUASI_STATIC]
+    elif args.only == "tuning":
+        paths = [p for p in paths if Path(p).stem not in held_out()]
+    elif args.only == "heldout":
+        paths = [p for p in paths if Path(p).stem in held_out()]
     # Longest first so the two workers finish together.
     paths.sort(key=lambda p: -os.path.getsize(p))
     rows = []

@@ -21,24 +21,37 @@ class FlightSchedule:
 
     A flight starts once no reference foot has been in contact for ``enter_frames``
     consecutive frames and ends once some foot has been in contact for ``leave_frames``
-    consecutive frames, so one noisy frame neither starts nor ends a flight.
+    consecutive frames, so one noisy frame neither starts nor ends a flight. The flags
+    passed in should be *height* contacts (sole near the floor): the speed criterion of the
+    tracker's stance detection also fires on reference foot skate (a standing foot sliding
+    > 0.5 m/s), which made 3-frame "flights" in asap_single_foot_balance_level4 and broke it.
+
+    An airborne phase longer than ``max_frames`` is no ballistic flight (a 1 s flight rises
+    1.2 m) but a motion resting on something other than the feet (holosoma_crawl_slope
+    crawls on knees and hands): the flight is dropped (``in_flight`` False, no landing event)
+    until a foot is back on the floor.
 
     Attributes:
         enter_frames: frames without any reference contact that start a flight (>= 1).
         leave_frames: frames with a reference contact that end it (>= 1).
+        max_frames: longest flight, frames (50 fps).
     """
 
     enter_frames: int = 2
     leave_frames: int = 2
+    max_frames: int = 50
 
     def __post_init__(self):
-        if self.enter_frames < 1 or self.leave_frames < 1:
-            raise ValueError(f"enter_frames and leave_frames must be >= 1; got {self.enter_frames}, {self.leave_frames}")
+        if self.enter_frames < 1 or self.leave_frames < 1 or self.max_frames < 1:
+            raise ValueError(f"enter_frames, leave_frames and max_frames must be >= 1; got "
+                             f"{self.enter_frames}, {self.leave_frames}, {self.max_frames}")
         self.reset()
 
     def reset(self) -> None:
         self.in_flight = False
         self._run = 0
+        self._length = 0
+        self._expired = False
 
     def update(self, ref_contact) -> tuple[bool, bool]:
         """Advance one frame with the reference's (2,) contact flags.
@@ -48,21 +61,30 @@ class FlightSchedule:
             a flight ended on this frame.
         """
         touching = bool(np.any(ref_contact))
+        if self._expired:
+            if touching:
+                self._expired, self._run = False, 0
+            else:
+                return False, False
         if self.in_flight:
             self._run = self._run + 1 if touching else 0
+            self._length += 1
             if self._run >= self.leave_frames:
                 self.in_flight, self._run = False, 0
                 return False, True
+            if self._length > self.max_frames:
+                self.in_flight, self._run, self._expired = False, 0, True
+                return False, False
             return True, False
         self._run = self._run + 1 if not touching else 0
         if self._run >= self.enter_frames:
-            self.in_flight, self._run = True, 0
+            self.in_flight, self._run, self._length = True, 0, 0
         return self.in_flight, False
 
 
-def flight_mask(ref_contact: np.ndarray, enter_frames: int = 2, leave_frames: int = 2) -> np.ndarray:
+def flight_mask(ref_contact: np.ndarray, enter_frames: int = 2, leave_frames: int = 2, max_frames: int = 50) -> np.ndarray:
     """(T,) bool flight phase of a whole (T, 2) contact sequence (offline :class:`FlightSchedule`)."""
-    s = FlightSchedule(enter_frames, leave_frames)
+    s = FlightSchedule(enter_frames, leave_frames, max_frames)
     return np.array([s.update(c)[0] for c in np.asarray(ref_contact, bool)], dtype=bool)
 
 

@@ -35,6 +35,8 @@ OFFSET_RATE = 0.3  # m/s, fastest drift of the reference-to-robot xy offset
 SWING_SPEED = 1.0  # m/s, fastest swing-foot target; a foot held down then released catches up at this speed
 MAX_TORSO_LEAN = np.radians(20.0)  # rad, torso targets tilted further are tilted back (waist pitch is 35 N m)
 PELVIS_MIN_HEIGHT = 0.5  # m, reference squats below this raise the CoM target by the deficit
+PREVIEW_FRAMES = 25  # frames (0.5 s) of the reference looked ahead for a foot's next touchdown
+SWING_REACH_SLACK = 0.05  # m, a swing foot may land this much beyond SWING_SPEED x time to touchdown
 
 
 @dataclass(frozen=True)
@@ -72,9 +74,12 @@ class Tracker:
         flight_hold: during a reference flight phase hold the takeoff stance and re-anchor
             the reference on the robot's feet (heading and position) at landing (v4);
             False: v3 behaviour (the airborne reference is tracked with the feet held down).
+        preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
+            capturable (v4); False: only once the capture point is inside the stance foot (v3).
     """
 
-    def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True):
+    def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
+                 preview_steps: bool = False):
         import mujoco
         import pinocchio as pin
 
@@ -83,6 +88,7 @@ class Tracker:
         self.mujoco, self.pin = mujoco, pin
         self.qp_every = qp_every
         self.flight_hold = bool(flight_hold)
+        self.preview_steps = bool(preview_steps)
         self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
@@ -135,7 +141,32 @@ class Tracker:
         self.yaw_offset = 0.0  # rad, heading added to every reference frame (re-anchoring at landings)
         self.hold_info = None  # the last reference frame with a foot in contact (the takeoff stance)
         self.in_flight = False
+        self.future = None  # preview of the reference (see set_preview)
+        self.released = np.zeros(2, bool)  # feet let go by the capturability test, until the reference lands them
         return self._state(0.0, 0, np.ones(2, bool))
+
+    def set_preview(self, frames) -> None:
+        """Give the tracker the whole reference ahead of time (optional; call after ``reset``).
+
+        With it a foot the reference lifts may leave the floor as soon as the step is
+        capturable (:meth:`_capturable_step`), instead of only once the capture point is
+        inside the remaining foot. ``frames``: (T, 36) the same frames later passed to
+        :meth:`step`, one per 50 Hz frame, frame 0 first.
+        """
+        saved = self.prev_ref
+        self.prev_ref = None
+        contact, corners = [], []
+        try:
+            for f in frames:
+                qpos = self._frame_qpos(f)
+                qpos[2] += self.z_offset
+                info = self._reference_info(sim.mj_to_pin_q(qpos))
+                self.prev_ref = info
+                contact.append(info["contact"])
+                corners.append([(M.rotation @ sim.SOLE_POINTS.T).T + M.translation for M in info["feet"]])
+        finally:
+            self.prev_ref = saved
+        self.future = {"contact": np.array(contact, bool), "corners": np.array(corners)}
 
     def step(self, ref_frame) -> TrackerState:
         """Track one 50 Hz reference frame (10 physics steps).
@@ -192,7 +223,7 @@ class Tracker:
         landing feet, and the xy offset snaps to the landing stance, so that the rest of
         the clip continues from where and how the robot actually stands.
         """
-        in_flight, landed = self.schedule.update(info["contact"])
+        in_flight, landed = self.schedule.update(info["sole"] < REF_CONTACT_HEIGHT)
         if landed:
             pin, m, d = self.pin, self.pin_model, self.qp.data
             pin.framesForwardKinematics(m, d, sim.mj_to_pin_q(self.mj_data.qpos))
@@ -282,7 +313,8 @@ class Tracker:
         landing = ref_c & ~on_ground & (low < LANDING_HEIGHT)
         sup_feet = stance | landing
         contact = stance.copy()
-        lifting = on_ground & ~stance
+        self.released &= ~ref_c
+        lifting = on_ground & ~stance & ~self.released
         if lifting.any() and sup_feet.any():
             com_act = pin.centerOfMass(m, d, q, v)
             vcom = d.vcom[0]
@@ -290,7 +322,10 @@ class Tracker:
             cp = com_act[:2] + vcom[:2] / omega
             poly = pts[np.repeat(sup_feet, 4), :2]
             if not (_inside(cp, poly, LIFT_MARGIN) and _inside(com_act[:2], poly, LIFT_MARGIN)):
-                contact |= lifting
+                if self.preview_steps and self._capturable_step(cp, omega, poly, lifting, act_feet):
+                    self.released |= lifting
+                else:
+                    contact |= lifting
         # Reference-to-robot offset from the feet both stand on (a foot the reference has already
         # moved but the robot still holds down would drag the whole reference with it), rate
         # limited so that a change of the stance set does not make every target jump.
@@ -365,6 +400,41 @@ class Tracker:
             foot_vel=foot_vel, contact=contact, points=active, com_acc=com_acc,
         )
         return target, contact
+
+    def _capturable_step(self, cp, omega, poly, lifting, act_feet) -> bool:
+        """Whether the foot the reference lifts may go now: the step is capturable.
+
+        From the preview, the reference puts the lifting foot back down ``T`` s from now at
+        a known place (rotated and shifted like every target). With the CoP held at the
+        stance-foot point nearest the capture point ``xi``, the LIPM capture point at
+        touchdown is ``p + (xi - p) exp(omega T)``; the foot may lift when that point is
+        inside the support after touchdown (stance foot plus landing foot, LIFT_MARGIN
+        inside); a landing place beyond SWING_SPEED x T is moved back within that reach.
+        v3 let a foot lift only once the capture point was inside the stance foot, which a
+        walking gait never satisfies (its capture point runs ahead of the stance foot):
+        gmt_basic_walk never lifted a foot and fell forward over its held feet.
+        """
+        if self.future is None or int(lifting.sum()) != 1:
+            return False
+        k = int(np.argmax(lifting))
+        t = self.frame
+        ahead = self.future["contact"][t + 1: t + 1 + PREVIEW_FRAMES, k]
+        if not ahead.any():
+            return False
+        frames = int(np.argmax(ahead)) + 1
+        T = frames * self.dt_frame
+        c, s = np.cos(self.yaw_offset), np.sin(self.yaw_offset)
+        Rz = np.array([[c, -s], [s, c]])
+        land = self.future["corners"][t + frames, k][:, :2] @ Rz.T + (self.offset_xy if self.offset_xy is not None else 0.0)
+        here = (act_feet[k].rotation @ sim.SOLE_POINTS.T).T[:, :2].mean(axis=0) + act_feet[k].translation[:2]
+        # The swing target moves toward the reference at SWING_SPEED: a landing place further
+        # than that reaches is where the foot will actually be at touchdown.
+        step = land.mean(axis=0) - here
+        reach = SWING_SPEED * T + SWING_REACH_SLACK
+        land = land - step * max(0.0, 1.0 - reach / max(np.linalg.norm(step), 1e-12))
+        p = _clamp_to_polygon(cp, poly, 0.0)
+        xi_T = p + (cp - p) * np.exp(omega * T)
+        return _inside(xi_T, np.vstack([poly, land]), LIFT_MARGIN)
 
     def _dcm_law(self, q, v, com_t, vcom_t, pts, active) -> np.ndarray:
         """Horizontal CoM acceleration (2,) m/s^2 from a capture-point (DCM) law.
@@ -469,6 +539,7 @@ class TrackResult:
         reference: the 50 fps, ground-aligned reference actually tracked (T frames).
         saturation: (T_e,) per-frame fraction of torque samples at the effort limit.
         contact: (T_e, 2) contact flags the controller used.
+        flight: (T_e,) frames in a reference flight phase (the robot held its takeoff stance).
         qp_failures: QP solves that did not converge.
         wall_s: wall-clock seconds of the rollout.
     """
@@ -478,8 +549,13 @@ class TrackResult:
     reference: dict
     saturation: np.ndarray
     contact: np.ndarray
+    flight: np.ndarray
     qp_failures: int
     wall_s: float
+
+    @property
+    def flight_frames(self) -> int:
+        return int(np.sum(self.flight))
 
     @property
     def success(self) -> bool:
@@ -497,7 +573,7 @@ class TrackResult:
 
 
 def track(reference: dict, seconds: float | None = None, ground_align: bool = True,
-          qp_every: int = 2, gains: Gains | None = None) -> TrackResult:
+          qp_every: int = 2, gains: Gains | None = None, **tracker_options) -> TrackResult:
     """Track a whole reference in closed loop and score it.
 
     Args:
@@ -506,6 +582,7 @@ def track(reference: dict, seconds: float | None = None, ground_align: bool = Tr
         ground_align: shift the clip so its feet touch the floor (see :func:`reference.ground_align`).
         qp_every: physics steps between QP solves.
         gains: controller gains.
+        tracker_options: further :class:`Tracker` keyword arguments (ablations, e.g. ``flight_hold=False``).
 
     Returns:
         :class:`TrackResult`; the rollout stops at the first frame below 0.3 m.
@@ -522,19 +599,21 @@ def track(reference: dict, seconds: float | None = None, ground_align: bool = Tr
     T = ref["joint_pos"].shape[0]
     frames = [np.concatenate([ref["root_pos"][t], ref["root_quat_wxyz"][t], ref["joint_pos"][t]]) for t in range(T)]
     t0 = time.perf_counter()
-    tr = Tracker(qp_every=qp_every, gains=gains)
+    tr = Tracker(qp_every=qp_every, gains=gains, **tracker_options)
     tr.reset(frames[0], ground_align=True)
+    tr.set_preview(frames)
     ref["root_pos"] = ref["root_pos"] + np.array([0.0, 0.0, tr.z_offset])
-    qs, sats, contacts, fails = [], [], [], 0
+    qs, sats, contacts, flights, fails = [], [], [], [], 0
     for t in range(T):
         st = tr.step(frames[t])
         qs.append(st.q)
         sats.append(st.saturation)
         contacts.append(st.contact)
+        flights.append(st.flight)
         fails += st.qp_failures
         if st.fallen:
             break
     qs = np.array(qs)
     executed = {"joint_pos": qs[:, 7:], "root_pos": qs[:, :3], "root_quat_wxyz": qs[:, 3:7]}
     metrics = tracking_metrics(executed, ref, saturation=np.array(sats))
-    return TrackResult(metrics, executed, ref, np.array(sats), np.array(contacts), fails, time.perf_counter() - t0)
+    return TrackResult(metrics, executed, ref, np.array(sats), np.array(contacts), np.array(flights, bool), fails, time.perf_counter() - t0)
