@@ -6,6 +6,7 @@ The policies are exported in the test itself (tmp_path) and run by onnxruntime.
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -104,3 +105,16 @@ def test_harness_tracker_runs_the_policy(tmp_path):
     ref = R.nominal_reference(0.2)
     out = run_tracker(tr, ref)
     assert out.executed["joint_pos"].shape == (10, 29) and out.saturation.shape == (10,)
+
+
+def test_gate_toml_tracker_table_builds_the_policy_tracker(tmp_path):
+    from flowguard.sim.tracking import Tracker as StreamingTracker
+    from flowguard.sim.tracking import load_tracker
+
+    path = _export(tmp_path / "zero.onnx")
+    tr = load_tracker({"factory": "examples.tracker.onnx_policy:OnnxPolicyTracker", "kwargs": {"policy": str(path)}},
+                      app_dir=Path(__file__).resolve().parents[1])
+    assert isinstance(tr, StreamingTracker) and isinstance(tr, OnnxPolicyTracker)
+    frame = _nominal_frame()
+    tr.reset(frame)
+    assert tr.step(frame).q.shape == (36,)
