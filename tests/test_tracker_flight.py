@@ -46,9 +46,11 @@ def test_flight_is_held_and_the_landing_re_anchors_the_heading():
     tr.reset(frames[0])
     states = [tr.step(f) for f in frames]
     flight = np.array([s.flight for s in states])
-    # debounce: the second airborne frame starts the flight, the second landed frame ends it
+    # debounce: the second airborne frame starts the flight; it ends on the second stance
+    # frame (foot low and slow), and the first landed frame is not one (the feet drop 20 cm
+    # in one frame: 10 m/s), so the flight ends at LANDING + 1
     expected = np.zeros(END, bool)
-    expected[TAKEOFF + 1: LANDING + 1] = True
+    expected[TAKEOFF + 1: LANDING + 2] = True
     np.testing.assert_array_equal(flight, expected)
     assert not any(s.fallen for s in states)
     assert all(s.contact.all() for s in states)  # the robot never left the floor

@@ -16,6 +16,7 @@ import csv
 import json
 import os
 import sys
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -39,7 +40,7 @@ def default_motions_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "motions"
 
 
-def _one(path: str) -> dict:
+def _one(path: str, options: dict | None = None) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from .heldout import held_out
     from .reference import load_clip
@@ -47,7 +48,7 @@ def _one(path: str) -> dict:
 
     name = Path(path).stem
     try:
-        res = track(load_clip(path))
+        res = track(load_clip(path), **(options or {}))
         row = res.summary()
         row.update(flight_frames=res.flight_frames, sim_s=round(len(res.saturation) * 0.02, 2))
     except Exception as e:  # noqa: BLE001 - one bad clip must not stop the table; it is reported
@@ -92,9 +93,18 @@ def main(argv=None) -> int:
     ap.add_argument("--motions", type=Path, default=default_motions_dir())
     ap.add_argument("--out", type=Path, default=Path("tracker_clips.csv"))
     ap.add_argument("--procs", type=int, default=2)
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=0|1",
+                    help="a boolean Tracker option for an ablation, e.g. flight_hold=0 (repeatable)")
     ap.add_argument("--only", choices=("all", "quasi", "tuning", "heldout"), default="all",
                     help="tuning: every clip except the held-out ones; heldout: only those")
     args = ap.parse_args(argv)
+    options = {}
+    for item in args.option:
+        name, _, value = item.partition("=")
+        if value not in ("0", "1") or not name.isidentifier():
+            print(f"--option must look like NAME=0 or NAME=1; got {item!r}", file=sys.stderr)
+            return 2
+        options[name] = value == "1"
     if not args.motions.is_dir():
         print(f"motions folder {args.motions} not found; set FLOWGUARD_MOTIONS", file=sys.stderr)
         return 2
@@ -111,7 +121,7 @@ def main(argv=None) -> int:
     paths.sort(key=lambda p: -os.path.getsize(p))
     rows = []
     with get_context("spawn").Pool(max(1, min(2, args.procs))) as pool:
-        for row in pool.imap_unordered(_one, paths):
+        for row in pool.imap_unordered(partial(_one, options=options), paths):
             rows.append(row)
             print(json.dumps(row), flush=True)
     rows.sort(key=lambda r: r["clip"])

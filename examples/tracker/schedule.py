@@ -21,10 +21,13 @@ class FlightSchedule:
 
     A flight starts once no reference foot has been in contact for ``enter_frames``
     consecutive frames and ends once some foot has been in contact for ``leave_frames``
-    consecutive frames, so one noisy frame neither starts nor ends a flight. The flags
-    passed in should be *height* contacts (sole near the floor): the speed criterion of the
-    tracker's stance detection also fires on reference foot skate (a standing foot sliding
+    consecutive frames, so one noisy frame neither starts nor ends a flight. A flight starts
+    from sole *heights* only (both feet above the contact height): the tracker's stance
+    flags (low and slow) also drop on reference foot skate (a standing foot sliding
     > 0.5 m/s), which made 3-frame "flights" in asap_single_foot_balance_level4 and broke it.
+    It ends on the stance flags (a foot low and slow again): ending on heights alone let the
+    landing re-anchor on a foot still sliding in, which broke asap_single_foot_jump_level2
+    and asap_CR7_level2.
 
     An airborne phase longer than ``max_frames`` is no ballistic flight (a 1 s flight rises
     1.2 m) but a motion resting on something other than the feet (holosoma_crawl_slope
@@ -53,14 +56,21 @@ class FlightSchedule:
         self._length = 0
         self._expired = False
 
-    def update(self, ref_contact) -> tuple[bool, bool]:
-        """Advance one frame with the reference's (2,) contact flags.
+    def update(self, ref_contact, airborne=None) -> tuple[bool, bool]:
+        """Advance one frame.
+
+        Args:
+            ref_contact: (2,) the reference's stance flags (foot low *and* slow); a flight
+                ends once one of them has held for ``leave_frames``.
+            airborne: (2,) both feet clearly off the floor (sole height only); a flight
+                starts once both have been for ``enter_frames``. None: ``~ref_contact``.
 
         Returns:
             ``(in_flight, landed)``: whether this frame is in a flight phase, and whether
             a flight ended on this frame.
         """
         touching = bool(np.any(ref_contact))
+        up = (not touching) if airborne is None else bool(np.all(airborne))
         if self._expired:
             if touching:
                 self._expired, self._run = False, 0
@@ -76,7 +86,7 @@ class FlightSchedule:
                 self.in_flight, self._run, self._expired = False, 0, True
                 return False, False
             return True, False
-        self._run = self._run + 1 if not touching else 0
+        self._run = self._run + 1 if up else 0
         if self._run >= self.enter_frames:
             self.in_flight, self._run, self._length = True, 0, 0
         return self.in_flight, False

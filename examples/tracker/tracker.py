@@ -35,6 +35,9 @@ OFFSET_RATE = 0.3  # m/s, fastest drift of the reference-to-robot xy offset
 SWING_SPEED = 1.0  # m/s, fastest swing-foot target; a foot held down then released catches up at this speed
 MAX_TORSO_LEAN = np.radians(20.0)  # rad, torso targets tilted further are tilted back (waist pitch is 35 N m)
 PELVIS_MIN_HEIGHT = 0.5  # m, reference squats below this raise the CoM target by the deficit
+PENETRATION_RATE = 0.5  # m/s, fastest change of the raise that lifts reference feet out of the floor
+PIVOT_RATE = 2.0  # rad/s, fastest turn of the reference heading toward the robot's stance feet
+LANDING_BLEND_FRAMES = 15  # frames (0.3 s) over which joint targets go from the held takeoff pose to the reference
 PREVIEW_FRAMES = 25  # frames (0.5 s) of the reference looked ahead for a foot's next touchdown
 SWING_REACH_SLACK = 0.05  # m, a swing foot may land this much beyond SWING_SPEED x time to touchdown
 
@@ -75,11 +78,19 @@ class Tracker:
             the reference on the robot's feet (heading and position) at landing (v4);
             False: v3 behaviour (the airborne reference is tracked with the feet held down).
         preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
-            capturable (v4); False: only once the capture point is inside the stance foot (v3).
+            capturable; False (default): only once the capture point is inside the stance
+            foot (v3). Tried in v4 and left off: it broke walking clips (README).
+        lift_penetration, pivot_follow, landing_blend, hold_centred: v4 changes tried on
+            asap_CR7_level2 and left off (none rescued it; pivot_follow broke
+            asap_single_foot_balance_level4): raise reference frames whose standing feet are
+            below the floor; turn the reference heading with the robot's stance feet; blend
+            the joint targets from the held pose after a landing; centre the CoM over the
+            feet while holding through a flight. See the README.
     """
 
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
-                 preview_steps: bool = False):
+                 preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
+                 landing_blend: bool = False, hold_centred: bool = False):
         import mujoco
         import pinocchio as pin
 
@@ -89,6 +100,10 @@ class Tracker:
         self.qp_every = qp_every
         self.flight_hold = bool(flight_hold)
         self.preview_steps = bool(preview_steps)
+        self.lift_penetration = bool(lift_penetration)
+        self.pivot_follow = bool(pivot_follow)
+        self.landing_blend = bool(landing_blend)
+        self.hold_centred = bool(hold_centred)
         self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
@@ -141,6 +156,9 @@ class Tracker:
         self.yaw_offset = 0.0  # rad, heading added to every reference frame (re-anchoring at landings)
         self.hold_info = None  # the last reference frame with a foot in contact (the takeoff stance)
         self.in_flight = False
+        self.penetration_dz = 0.0  # m, current raise of the reference out of the floor
+        self.pivot_request = None  # (heading error rad, stance centre (2,)) from the last QP tick
+        self.blend = None  # (held joint targets (29,), frames since landing) during a landing transition
         self.future = None  # preview of the reference (see set_preview)
         self.released = np.zeros(2, bool)  # feet let go by the capturability test, until the reference lands them
         return self._state(0.0, 0, np.ones(2, bool))
@@ -176,7 +194,11 @@ class Tracker:
         """
         qpos_ref = self._frame_qpos(ref_frame)
         qpos_ref[2] += self.z_offset
-        info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)))
+        if self.pivot_request is not None:
+            self._follow_pivot(*self.pivot_request)
+            self.pivot_request = None
+        self._dz_before_frame = self.penetration_dz
+        info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)), lift_penetration=True)
         prev = self.prev_ref or info
         self.prev_ref = info
         self.in_flight = False
@@ -213,6 +235,24 @@ class Tracker:
         return self._state(sat / (PHYSICS_PER_FRAME * 29), fails, contact)
 
     # -- internals -----------------------------------------------------------
+    def _follow_pivot(self, yaw_err: float, center: np.ndarray) -> None:
+        """Turn the reference about the robot's stance centre by the stance feet's heading error.
+
+        A reference that pivots on a standing foot (asap_CR7_level2 spins on its right foot
+        before its jump) turns a foot the robot keeps flat on the floor: the pelvis target
+        then twisted the robot's hip yaw to 1.8 rad and its pelvis 0.6-1.3 rad off, and it
+        fell after landing. The heading offset follows the stance feet at up to PIVOT_RATE,
+        about ``center`` (m, world xy), so the reference turns with the foot the robot holds.
+        """
+        dpsi = float(np.clip(yaw_err, -PIVOT_RATE * self.dt_frame, PIVOT_RATE * self.dt_frame))
+        if abs(dpsi) < 1e-12:
+            return
+        self.yaw_offset = wrap(self.yaw_offset + dpsi)
+        c, s = np.cos(dpsi), np.sin(dpsi)
+        Rz = np.array([[c, -s], [s, c]])
+        # p' = Rz(psi) p + off turned about center: off' = Rz(dpsi) (off - center) + center.
+        self.offset_xy = Rz @ (self.offset_xy - center) + center
+
     def _flight_phase(self, qpos_ref, info, prev):
         """Reference info to track this frame, given the flight schedule.
 
@@ -223,7 +263,7 @@ class Tracker:
         landing feet, and the xy offset snaps to the landing stance, so that the rest of
         the clip continues from where and how the robot actually stands.
         """
-        in_flight, landed = self.schedule.update(info["sole"] < REF_CONTACT_HEIGHT)
+        in_flight, landed = self.schedule.update(info["contact"], airborne=info["sole"] >= REF_CONTACT_HEIGHT)
         if landed:
             pin, m, d = self.pin, self.pin_model, self.qp.data
             pin.framesForwardKinematics(m, d, sim.mj_to_pin_q(self.mj_data.qpos))
@@ -231,10 +271,13 @@ class Tracker:
             ref = mean_yaw([yaw_of(f.rotation) for f in info["feet"]])
             self.yaw_offset = wrap(self.yaw_offset + act - ref)
             self.prev_ref = None  # no velocity from the heading change itself
-            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)))
+            self.penetration_dz = self._dz_before_frame  # this frame's raise is stepped once
+            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)), lift_penetration=True)
             self.prev_ref = info
             prev = info
             self.offset_xy = None
+        if landed and self.hold_info is not None and self.landing_blend:
+            self.blend = (self.hold_info["q"][7:].copy(), 0)
         if in_flight and self.hold_info is not None:
             self.in_flight = True
             h = self.hold_info
@@ -242,6 +285,18 @@ class Tracker:
             return held, held
         if info["contact"].any():
             self.hold_info = info
+        if self.blend is not None:
+            # Landing transition: the joint targets move from the held takeoff pose to the
+            # reference over LANDING_BLEND_FRAMES. Switching at once asked for up to 1.9 rad
+            # joint steps (arms, hips) at touchdown; the reaction tipped asap_CR7_level2 over.
+            q_hold, k = self.blend
+            w0 = _smoothstep(k / LANDING_BLEND_FRAMES)
+            w1 = _smoothstep((k + 1) / LANDING_BLEND_FRAMES)
+            prev = {**prev, "q": prev["q"].copy()}
+            info = {**info, "q": info["q"].copy(), "v": info["v"] * w1}
+            prev["q"][7:] = q_hold + w0 * (prev["q"][7:] - q_hold)
+            info["q"][7:] = q_hold + w1 * (info["q"][7:] - q_hold)
+            self.blend = None if k + 1 >= LANDING_BLEND_FRAMES else (q_hold, k + 1)
         return info, prev
 
     # -- helpers -----------------------------------------------------------
@@ -267,7 +322,7 @@ class Tracker:
         M = data.oMf[fid]
         return float(np.min((M.rotation @ sim.SOLE_POINTS.T)[2] + M.translation[2]))
 
-    def _reference_info(self, q_ref) -> dict:
+    def _reference_info(self, q_ref, lift_penetration: bool = False) -> dict:
         pin, m, d = self.pin, self.pin_model, self.ref_data
         q_ref = refmod.flatten_feet(m, d, q_ref)
         pin.framesForwardKinematics(m, d, q_ref)
@@ -275,6 +330,23 @@ class Tracker:
         feet = [d.oMf[fid].copy() for fid in self.foot_ids]
         torso_rot = d.oMf[self.qp.torso_id].rotation.copy()
         sole = np.array([self._sole_min(d, fid) for fid in self.foot_ids])
+        if lift_penetration and self.lift_penetration:
+            # Retargeted landings and crouches push the standing feet up to 8 cm into the
+            # floor (asap_CR7_level2, asap_jump_degree): the whole frame is raised until its
+            # lowest standing foot is on the floor, so CoM and pelvis targets agree with feet
+            # that the robot keeps on the floor. Rate-limited; held while no foot is low.
+            low = sole < REF_CONTACT_HEIGHT
+            want = max(0.0, -float(sole[low].min())) if low.any() else self.penetration_dz
+            step = np.clip(want - self.penetration_dz, -PENETRATION_RATE * self.dt_frame, PENETRATION_RATE * self.dt_frame)
+            self.penetration_dz += float(step)
+            if self.penetration_dz > 0.0:
+                dz = self.penetration_dz
+                q_ref = q_ref.copy()
+                q_ref[2] += dz
+                com[2] += dz
+                for f in feet:
+                    f.translation = f.translation + np.array([0.0, 0.0, dz])
+                sole = sole + dz
         info = {"q": q_ref, "com": com, "feet": feet, "sole": sole, "torso_rot": torso_rot}
         prev = self.prev_ref
         if prev is None:
@@ -334,6 +406,11 @@ class Tracker:
             act_c = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(act_feet, basis) if c], axis=0)
             ref_cc = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(info["feet"], basis) if c], axis=0)
             want = act_c - ref_cc
+            if self.pivot_follow and self.offset_xy is not None:
+                # Heading error of the stance feet, applied once per frame in step().
+                yaw_err = wrap(mean_yaw([yaw_of(f.rotation) for f, c in zip(act_feet, basis) if c])
+                               - mean_yaw([yaw_of(f.rotation) for f, c in zip(info["feet"], basis) if c]))
+                self.pivot_request = (yaw_err, act_c.copy())
             if self.offset_xy is None:
                 self.offset_xy = want
             else:
@@ -360,6 +437,11 @@ class Tracker:
             com[:2] = _clamp_to_polygon(com[:2], pts[np.repeat(sup_feet, 4), :2], POLYGON_MARGIN)
         elif contact.any():
             com[:2] = _clamp_to_polygon(com[:2], pts[active, :2], POLYGON_MARGIN)
+        if self.in_flight and self.hold_centred and sup_feet.any():
+            # Holding through a reference flight: the takeoff frame's CoM is already moving
+            # off the feet (asap_CR7_level2 waited out the flight with its CoM 2 cm behind its
+            # toes and tipped over after landing); stand centred over the feet instead.
+            com[:2] = pts[np.repeat(sup_feet, 4), :2].mean(axis=0)
         if np.linalg.norm(com[:2] - com_free) > 1e-9:
             # A clamped target sits still on the polygon's boundary: the reference's CoM
             # velocity (a step the robot has not taken yet) would put the capture-point
@@ -467,6 +549,12 @@ class Tracker:
             q=d.qpos.copy(), qvel=d.qvel.copy(), frame=self.frame, fallen=bool(self.fallen),
             saturation=float(sat), qp_failures=int(fails), contact=contact.copy(), flight=bool(self.in_flight),
         )
+
+
+def _smoothstep(x: float) -> float:
+    """0 at x <= 0, 1 at x >= 1, C1 in between (3 x^2 - 2 x^3)."""
+    x = min(max(float(x), 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
 
 
 def _limit_lean(R: np.ndarray, max_lean: float) -> np.ndarray:
