@@ -66,3 +66,20 @@ def test_without_the_flight_hold_nothing_is_flagged():
     tr.reset(frames[0])
     states = [tr.step(f) for f in frames]
     assert not any(s.flight for s in states) and tr.yaw_offset == 0.0
+
+
+def test_a_reference_pivoting_on_its_standing_feet_is_turned_back():
+    # The whole standing reference turns 90 deg about the origin in 0.6 s, feet on the floor:
+    # a flat robot foot cannot pivot, so pivot_cancel turns the reference back by its stance
+    # feet's own turn, and the robot's heading stays put.
+    ref = R.nominal_reference(1.0)
+    frames = []
+    for t in range(50):
+        f = np.concatenate([ref["root_pos"][t], ref["root_quat_wxyz"][t], ref["joint_pos"][t]])
+        frames.append(rotate_frame_z(f, TURN * min(1.0, max(0.0, (t - 10) / 30))))
+    tr = Tracker(pivot_cancel=True)
+    tr.reset(frames[0])
+    states = [tr.step(f) for f in frames]
+    assert not any(s.fallen for s in states)
+    assert wrap(tr.yaw_offset + TURN) == pytest.approx(0.0, abs=np.radians(5))
+    assert abs(wrap(_heading(states[-1].q))) < np.radians(10)

@@ -90,7 +90,7 @@ class Tracker:
 
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
-                 landing_blend: bool = False, hold_centred: bool = False):
+                 landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False):
         import mujoco
         import pinocchio as pin
 
@@ -104,6 +104,7 @@ class Tracker:
         self.pivot_follow = bool(pivot_follow)
         self.landing_blend = bool(landing_blend)
         self.hold_centred = bool(hold_centred)
+        self.pivot_cancel = bool(pivot_cancel)
         self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
@@ -157,6 +158,7 @@ class Tracker:
         self.hold_info = None  # the last reference frame with a foot in contact (the takeoff stance)
         self.in_flight = False
         self.penetration_dz = 0.0  # m, current raise of the reference out of the floor
+        self.applied_dpsi = 0.0
         self.pivot_request = None  # (heading error rad, stance centre (2,)) from the last QP tick
         self.blend = None  # (held joint targets (29,), frames since landing) during a landing transition
         self.future = None  # preview of the reference (see set_preview)
@@ -194,9 +196,11 @@ class Tracker:
         """
         qpos_ref = self._frame_qpos(ref_frame)
         qpos_ref[2] += self.z_offset
+        psi_before = self.yaw_offset
         if self.pivot_request is not None:
             self._follow_pivot(*self.pivot_request)
             self.pivot_request = None
+        self.applied_dpsi = wrap(self.yaw_offset - psi_before)
         self._dz_before_frame = self.penetration_dz
         info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)), lift_penetration=True)
         prev = self.prev_ref or info
@@ -244,7 +248,7 @@ class Tracker:
         fell after landing. The heading offset follows the stance feet at up to PIVOT_RATE,
         about ``center`` (m, world xy), so the reference turns with the foot the robot holds.
         """
-        dpsi = float(np.clip(yaw_err, -PIVOT_RATE * self.dt_frame, PIVOT_RATE * self.dt_frame))
+        dpsi = float(np.clip(yaw_err, -PIVOT_RATE * self.dt_frame, PIVOT_RATE * self.dt_frame)) if self.pivot_follow else float(yaw_err)
         if abs(dpsi) < 1e-12:
             return
         self.yaw_offset = wrap(self.yaw_offset + dpsi)
@@ -411,6 +415,13 @@ class Tracker:
                 yaw_err = wrap(mean_yaw([yaw_of(f.rotation) for f, c in zip(act_feet, basis) if c])
                                - mean_yaw([yaw_of(f.rotation) for f, c in zip(info["feet"], basis) if c]))
                 self.pivot_request = (yaw_err, act_c.copy())
+            elif self.pivot_cancel and self.offset_xy is not None and prev is not info:
+                # The reference's own turn of its stance feet this frame (a pivot), undone
+                # about the robot's stance centre once per frame in step().
+                turn = wrap(mean_yaw([yaw_of(f.rotation) for f, c in zip(info["feet"], basis) if c])
+                            - mean_yaw([yaw_of(f.rotation) for f, c in zip(prev["feet"], basis) if c])
+                            - self.applied_dpsi)  # prev was turned by the heading offset before this frame's step
+                self.pivot_request = (-turn, act_c.copy())
             if self.offset_xy is None:
                 self.offset_xy = want
             else:
