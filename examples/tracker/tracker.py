@@ -37,6 +37,7 @@ MAX_TORSO_LEAN = np.radians(20.0)  # rad, torso targets tilted further are tilte
 PELVIS_MIN_HEIGHT = 0.5  # m, reference squats below this raise the CoM target by the deficit
 PENETRATION_RATE = 0.5  # m/s, fastest change of the raise that lifts reference feet out of the floor
 PIVOT_RATE = 2.0  # rad/s, fastest turn of the reference heading toward the robot's stance feet
+PIVOT_MIN_RATE = 1.0  # rad/s, slower stance-foot turns of the reference are left alone
 LANDING_BLEND_FRAMES = 15  # frames (0.3 s) over which joint targets go from the held takeoff pose to the reference
 PREVIEW_FRAMES = 25  # frames (0.5 s) of the reference looked ahead for a foot's next touchdown
 SWING_REACH_SLACK = 0.05  # m, a swing foot may land this much beyond SWING_SPEED x time to touchdown
@@ -80,12 +81,13 @@ class Tracker:
         preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
             capturable; False (default): only once the capture point is inside the stance
             foot (v3). Tried in v4 and left off: it broke walking clips (README).
-        lift_penetration, pivot_follow, landing_blend, hold_centred: v4 changes tried on
-            asap_CR7_level2 and left off (none rescued it; pivot_follow broke
-            asap_single_foot_balance_level4): raise reference frames whose standing feet are
-            below the floor; turn the reference heading with the robot's stance feet; blend
-            the joint targets from the held pose after a landing; centre the CoM over the
-            feet while holding through a flight. See the README.
+        lift_penetration, pivot_follow, landing_blend, hold_centred, pivot_cancel: v4
+            changes tried on asap_CR7_level2 and left off (README, "tried and left off"):
+            raise reference frames whose standing feet are below the floor; turn the
+            reference heading with the robot's stance feet; blend the joint targets from the
+            held pose after a landing; centre the CoM over the feet while holding through a
+            flight; undo the reference's own turns of its stance feet faster than
+            PIVOT_MIN_RATE (rescues asap_CR7_level2 but loses asap_shoot_level3).
     """
 
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
@@ -421,7 +423,8 @@ class Tracker:
                 turn = wrap(mean_yaw([yaw_of(f.rotation) for f, c in zip(info["feet"], basis) if c])
                             - mean_yaw([yaw_of(f.rotation) for f, c in zip(prev["feet"], basis) if c])
                             - self.applied_dpsi)  # prev was turned by the heading offset before this frame's step
-                self.pivot_request = (-turn, act_c.copy())
+                if abs(turn) > PIVOT_MIN_RATE * self.dt_frame:
+                    self.pivot_request = (-turn, act_c.copy())
             if self.offset_xy is None:
                 self.offset_xy = want
             else:
