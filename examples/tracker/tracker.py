@@ -242,13 +242,14 @@ class Tracker:
 
     # -- internals -----------------------------------------------------------
     def _follow_pivot(self, yaw_err: float, center: np.ndarray) -> None:
-        """Turn the reference about the robot's stance centre by the stance feet's heading error.
+        """Turn the reference heading by ``yaw_err`` (rad) about ``center`` (m, world xy).
 
-        A reference that pivots on a standing foot (asap_CR7_level2 spins on its right foot
-        before its jump) turns a foot the robot keeps flat on the floor: the pelvis target
-        then twisted the robot's hip yaw to 1.8 rad and its pelvis 0.6-1.3 rad off, and it
-        fell after landing. The heading offset follows the stance feet at up to PIVOT_RATE,
-        about ``center`` (m, world xy), so the reference turns with the foot the robot holds.
+        For the pivot options (both off by default). A reference that pivots on a standing
+        foot (asap_CR7_level2 spins on its right foot before its jump) turns a foot the robot
+        keeps flat on the floor: the pelvis target twisted the robot's hip yaw to 1.8 rad and
+        its pelvis 0.6-1.3 rad off, and it fell after landing. ``pivot_cancel`` undoes the
+        reference's own stance-foot turn (rescues asap_CR7_level2, loses asap_shoot_level3);
+        ``pivot_follow`` turns it toward the robot's stance feet at up to PIVOT_RATE.
         """
         dpsi = float(np.clip(yaw_err, -PIVOT_RATE * self.dt_frame, PIVOT_RATE * self.dt_frame)) if self.pivot_follow else float(yaw_err)
         if abs(dpsi) < 1e-12:
@@ -292,9 +293,9 @@ class Tracker:
         if info["contact"].any():
             self.hold_info = info
         if self.blend is not None:
-            # Landing transition: the joint targets move from the held takeoff pose to the
-            # reference over LANDING_BLEND_FRAMES. Switching at once asked for up to 1.9 rad
-            # joint steps (arms, hips) at touchdown; the reaction tipped asap_CR7_level2 over.
+            # Landing transition (option, off): the joint targets move from the held takeoff
+            # pose to the reference over LANDING_BLEND_FRAMES. Switching at once asks for up to
+            # 1.9 rad joint steps at touchdown on asap_CR7_level2; blending did not save it.
             q_hold, k = self.blend
             w0 = _smoothstep(k / LANDING_BLEND_FRAMES)
             w1 = _smoothstep((k + 1) / LANDING_BLEND_FRAMES)
@@ -337,10 +338,11 @@ class Tracker:
         torso_rot = d.oMf[self.qp.torso_id].rotation.copy()
         sole = np.array([self._sole_min(d, fid) for fid in self.foot_ids])
         if lift_penetration and self.lift_penetration:
-            # Retargeted landings and crouches push the standing feet up to 8 cm into the
-            # floor (asap_CR7_level2, asap_jump_degree): the whole frame is raised until its
+            # Option (off): retargeted landings and crouches push the standing feet up to 8 cm
+            # into the floor (asap_CR7_level2, asap_jump_degree): raise the whole frame until its
             # lowest standing foot is on the floor, so CoM and pelvis targets agree with feet
-            # that the robot keeps on the floor. Rate-limited; held while no foot is low.
+            # the robot keeps on the floor. Rate-limited; held while no foot is low. It changed
+            # no outcome on the clips tried.
             low = sole < REF_CONTACT_HEIGHT
             want = max(0.0, -float(sole[low].min())) if low.any() else self.penetration_dz
             step = np.clip(want - self.penetration_dz, -PENETRATION_RATE * self.dt_frame, PENETRATION_RATE * self.dt_frame)
@@ -452,9 +454,9 @@ class Tracker:
         elif contact.any():
             com[:2] = _clamp_to_polygon(com[:2], pts[active, :2], POLYGON_MARGIN)
         if self.in_flight and self.hold_centred and sup_feet.any():
-            # Holding through a reference flight: the takeoff frame's CoM is already moving
-            # off the feet (asap_CR7_level2 waited out the flight with its CoM 2 cm behind its
-            # toes and tipped over after landing); stand centred over the feet instead.
+            # Option (off): hold through a reference flight centred over the feet rather than
+            # at the takeoff frame's CoM, which is already moving off them (asap_CR7_level2
+            # waits out its flight 2 cm behind its toes); it did not save asap_CR7_level2.
             com[:2] = pts[np.repeat(sup_feet, 4), :2].mean(axis=0)
         if np.linalg.norm(com[:2] - com_free) > 1e-9:
             # A clamped target sits still on the polygon's boundary: the reference's CoM
