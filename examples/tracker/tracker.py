@@ -17,6 +17,7 @@ from scipy.spatial import ConvexHull
 from . import reference as refmod
 from . import sim
 from .controller import Gains, Target, WholeBodyQP, low_level_gains
+from .schedule import FlightSchedule, mean_yaw, rotate_frame_z, wrap, yaw_of
 
 PHYSICS_PER_FRAME = 10
 FALL_HEIGHT = 0.3  # m, pelvis height below which the robot has fallen (paper: base height > 0.3 m)
@@ -34,6 +35,12 @@ OFFSET_RATE = 0.3  # m/s, fastest drift of the reference-to-robot xy offset
 SWING_SPEED = 1.0  # m/s, fastest swing-foot target; a foot held down then released catches up at this speed
 MAX_TORSO_LEAN = np.radians(20.0)  # rad, torso targets tilted further are tilted back (waist pitch is 35 N m)
 PELVIS_MIN_HEIGHT = 0.5  # m, reference squats below this raise the CoM target by the deficit
+PENETRATION_RATE = 0.5  # m/s, fastest change of the raise that lifts reference feet out of the floor
+PIVOT_RATE = 2.0  # rad/s, fastest turn of the reference heading toward the robot's stance feet
+PIVOT_MIN_RATE = 1.0  # rad/s, slower stance-foot turns of the reference are left alone
+LANDING_BLEND_FRAMES = 15  # frames (0.3 s) over which joint targets go from the held takeoff pose to the reference
+PREVIEW_FRAMES = 25  # frames (0.5 s) of the reference looked ahead for a foot's next touchdown
+SWING_REACH_SLACK = 0.05  # m, a swing foot may land this much beyond SWING_SPEED x time to touchdown
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,8 @@ class TrackerState:
         saturation: fraction of (physics step, joint) samples at the torque limit in this frame.
         qp_failures: QP solves that did not converge in this frame.
         contact: (2,) left/right contact used by the controller at the end of the frame.
+        flight: the reference is in a flight phase on this frame (the robot holds its takeoff
+            stance instead, see :mod:`.schedule`).
     """
 
     q: np.ndarray
@@ -57,6 +66,7 @@ class TrackerState:
     saturation: float
     qp_failures: int
     contact: np.ndarray
+    flight: bool = False
 
 
 class Tracker:
@@ -65,9 +75,24 @@ class Tracker:
     Args:
         qp_every: physics steps between QP solves (1 = 500 Hz QP, 10 = 50 Hz).
         gains: controller gains.
+        flight_hold: during a reference flight phase hold the takeoff stance and re-anchor
+            the reference on the robot's feet (heading and position) at landing (v4);
+            False: v3 behaviour (the airborne reference is tracked with the feet held down).
+        preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
+            capturable; False (default): only once the capture point is inside the stance
+            foot (v3). Tried in v4 and left off: it broke walking clips (README).
+        lift_penetration, pivot_follow, landing_blend, hold_centred, pivot_cancel: v4
+            changes tried on asap_CR7_level2 and left off (README, "tried and left off"):
+            raise reference frames whose standing feet are below the floor; turn the
+            reference heading with the robot's stance feet; blend the joint targets from the
+            held pose after a landing; centre the CoM over the feet while holding through a
+            flight; undo the reference's own turns of its stance feet faster than
+            PIVOT_MIN_RATE (rescues asap_CR7_level2 but loses asap_shoot_level3).
     """
 
-    def __init__(self, qp_every: int = 2, gains: Gains | None = None):
+    def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
+                 preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
+                 landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False):
         import mujoco
         import pinocchio as pin
 
@@ -75,6 +100,14 @@ class Tracker:
             raise ValueError(f"qp_every must be in [1, {PHYSICS_PER_FRAME}]; got {qp_every}")
         self.mujoco, self.pin = mujoco, pin
         self.qp_every = qp_every
+        self.flight_hold = bool(flight_hold)
+        self.preview_steps = bool(preview_steps)
+        self.lift_penetration = bool(lift_penetration)
+        self.pivot_follow = bool(pivot_follow)
+        self.landing_blend = bool(landing_blend)
+        self.hold_centred = bool(hold_centred)
+        self.pivot_cancel = bool(pivot_cancel)
+        self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
         self.pin_model = sim.build_pinocchio()
@@ -122,7 +155,40 @@ class Tracker:
         self.tau_ff = np.zeros(29)
         self.plan = None
         self.fallen = False
+        self.schedule.reset()
+        self.yaw_offset = 0.0  # rad, heading added to every reference frame (re-anchoring at landings)
+        self.hold_info = None  # the last reference frame with a foot in contact (the takeoff stance)
+        self.in_flight = False
+        self.penetration_dz = 0.0  # m, current raise of the reference out of the floor
+        self.applied_dpsi = 0.0
+        self.pivot_request = None  # (heading error rad, stance centre (2,)) from the last QP tick
+        self.blend = None  # (held joint targets (29,), frames since landing) during a landing transition
+        self.future = None  # preview of the reference (see set_preview)
+        self.released = np.zeros(2, bool)  # feet let go by the capturability test, until the reference lands them
         return self._state(0.0, 0, np.ones(2, bool))
+
+    def set_preview(self, frames) -> None:
+        """Give the tracker the whole reference ahead of time (optional; call after ``reset``).
+
+        With it a foot the reference lifts may leave the floor as soon as the step is
+        capturable (:meth:`_capturable_step`), instead of only once the capture point is
+        inside the remaining foot. ``frames``: (T, 36) the same frames later passed to
+        :meth:`step`, one per 50 Hz frame, frame 0 first.
+        """
+        saved = self.prev_ref
+        self.prev_ref = None
+        contact, corners = [], []
+        try:
+            for f in frames:
+                qpos = self._frame_qpos(f)
+                qpos[2] += self.z_offset
+                info = self._reference_info(sim.mj_to_pin_q(qpos))
+                self.prev_ref = info
+                contact.append(info["contact"])
+                corners.append([(M.rotation @ sim.SOLE_POINTS.T).T + M.translation for M in info["feet"]])
+        finally:
+            self.prev_ref = saved
+        self.future = {"contact": np.array(contact, bool), "corners": np.array(corners)}
 
     def step(self, ref_frame) -> TrackerState:
         """Track one 50 Hz reference frame (10 physics steps).
@@ -132,10 +198,18 @@ class Tracker:
         """
         qpos_ref = self._frame_qpos(ref_frame)
         qpos_ref[2] += self.z_offset
-        q_ref = sim.mj_to_pin_q(qpos_ref)
-        info = self._reference_info(q_ref)
+        psi_before = self.yaw_offset
+        if self.pivot_request is not None:
+            self._follow_pivot(*self.pivot_request)
+            self.pivot_request = None
+        self.applied_dpsi = wrap(self.yaw_offset - psi_before)
+        self._dz_before_frame = self.penetration_dz
+        info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)), lift_penetration=True)
         prev = self.prev_ref or info
         self.prev_ref = info
+        self.in_flight = False
+        if self.flight_hold:
+            info, prev = self._flight_phase(qpos_ref, info, prev)
         self.frame += 1
         m, d = self.mj_model, self.mj_data
         sat = 0
@@ -167,6 +241,72 @@ class Tracker:
         return self._state(sat / (PHYSICS_PER_FRAME * 29), fails, contact)
 
     # -- internals -----------------------------------------------------------
+    def _follow_pivot(self, yaw_err: float, center: np.ndarray) -> None:
+        """Turn the reference heading by ``yaw_err`` (rad) about ``center`` (m, world xy).
+
+        For the pivot options (both off by default). A reference that pivots on a standing
+        foot (asap_CR7_level2 spins on its right foot before its jump) turns a foot the robot
+        keeps flat on the floor: the pelvis target twisted the robot's hip yaw to 1.8 rad and
+        its pelvis 0.6-1.3 rad off, and it fell after landing. ``pivot_cancel`` undoes the
+        reference's own stance-foot turn (rescues asap_CR7_level2, loses asap_shoot_level3);
+        ``pivot_follow`` turns it toward the robot's stance feet at up to PIVOT_RATE.
+        """
+        dpsi = float(np.clip(yaw_err, -PIVOT_RATE * self.dt_frame, PIVOT_RATE * self.dt_frame)) if self.pivot_follow else float(yaw_err)
+        if abs(dpsi) < 1e-12:
+            return
+        self.yaw_offset = wrap(self.yaw_offset + dpsi)
+        c, s = np.cos(dpsi), np.sin(dpsi)
+        Rz = np.array([[c, -s], [s, c]])
+        # p' = Rz(psi) p + off turned about center: off' = Rz(dpsi) (off - center) + center.
+        self.offset_xy = Rz @ (self.offset_xy - center) + center
+
+    def _flight_phase(self, qpos_ref, info, prev):
+        """Reference info to track this frame, given the flight schedule.
+
+        In a reference flight phase the robot keeps the last reference frame that had a
+        foot in contact (its takeoff stance), standing on both feet, at rest: it does not
+        jump. When the reference lands, the reference is re-anchored on the robot: its
+        heading is turned by the difference between the robot's feet and the reference's
+        landing feet, and the xy offset snaps to the landing stance, so that the rest of
+        the clip continues from where and how the robot actually stands.
+        """
+        in_flight, landed = self.schedule.update(info["contact"], airborne=info["sole"] >= REF_CONTACT_HEIGHT)
+        if landed:
+            pin, m, d = self.pin, self.pin_model, self.qp.data
+            pin.framesForwardKinematics(m, d, sim.mj_to_pin_q(self.mj_data.qpos))
+            act = mean_yaw([yaw_of(d.oMf[fid].rotation) for fid in self.foot_ids])
+            ref = mean_yaw([yaw_of(f.rotation) for f in info["feet"]])
+            self.yaw_offset = wrap(self.yaw_offset + act - ref)
+            self.prev_ref = None  # no velocity from the heading change itself
+            self.penetration_dz = self._dz_before_frame  # this frame's raise is stepped once
+            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)), lift_penetration=True)
+            self.prev_ref = info
+            prev = info
+            self.offset_xy = None
+        if landed and self.hold_info is not None and self.landing_blend:
+            self.blend = (self.hold_info["q"][7:].copy(), 0)
+        if in_flight and self.hold_info is not None:
+            self.in_flight = True
+            h = self.hold_info
+            held = {**h, "v": np.zeros(35), "vcom": np.zeros(3), "vfeet": np.zeros((2, 3)), "contact": np.ones(2, bool)}
+            return held, held
+        if info["contact"].any():
+            self.hold_info = info
+        if self.blend is not None:
+            # Landing transition (option, off): the joint targets move from the held takeoff
+            # pose to the reference over LANDING_BLEND_FRAMES. Switching at once asks for up to
+            # 1.9 rad joint steps at touchdown on asap_CR7_level2; blending did not save it.
+            q_hold, k = self.blend
+            w0 = _smoothstep(k / LANDING_BLEND_FRAMES)
+            w1 = _smoothstep((k + 1) / LANDING_BLEND_FRAMES)
+            prev = {**prev, "q": prev["q"].copy()}
+            info = {**info, "q": info["q"].copy(), "v": info["v"] * w1}
+            prev["q"][7:] = q_hold + w0 * (prev["q"][7:] - q_hold)
+            info["q"][7:] = q_hold + w1 * (info["q"][7:] - q_hold)
+            self.blend = None if k + 1 >= LANDING_BLEND_FRAMES else (q_hold, k + 1)
+        return info, prev
+
+    # -- helpers -----------------------------------------------------------
     @staticmethod
     def _frame_qpos(frame) -> np.ndarray:
         if isinstance(frame, dict):
@@ -189,7 +329,7 @@ class Tracker:
         M = data.oMf[fid]
         return float(np.min((M.rotation @ sim.SOLE_POINTS.T)[2] + M.translation[2]))
 
-    def _reference_info(self, q_ref) -> dict:
+    def _reference_info(self, q_ref, lift_penetration: bool = False) -> dict:
         pin, m, d = self.pin, self.pin_model, self.ref_data
         q_ref = refmod.flatten_feet(m, d, q_ref)
         pin.framesForwardKinematics(m, d, q_ref)
@@ -197,6 +337,24 @@ class Tracker:
         feet = [d.oMf[fid].copy() for fid in self.foot_ids]
         torso_rot = d.oMf[self.qp.torso_id].rotation.copy()
         sole = np.array([self._sole_min(d, fid) for fid in self.foot_ids])
+        if lift_penetration and self.lift_penetration:
+            # Option (off): retargeted landings and crouches push the standing feet up to 8 cm
+            # into the floor (asap_CR7_level2, asap_jump_degree): raise the whole frame until its
+            # lowest standing foot is on the floor, so CoM and pelvis targets agree with feet
+            # the robot keeps on the floor. Rate-limited; held while no foot is low. It changed
+            # no outcome on the clips tried.
+            low = sole < REF_CONTACT_HEIGHT
+            want = max(0.0, -float(sole[low].min())) if low.any() else self.penetration_dz
+            step = np.clip(want - self.penetration_dz, -PENETRATION_RATE * self.dt_frame, PENETRATION_RATE * self.dt_frame)
+            self.penetration_dz += float(step)
+            if self.penetration_dz > 0.0:
+                dz = self.penetration_dz
+                q_ref = q_ref.copy()
+                q_ref[2] += dz
+                com[2] += dz
+                for f in feet:
+                    f.translation = f.translation + np.array([0.0, 0.0, dz])
+                sole = sole + dz
         info = {"q": q_ref, "com": com, "feet": feet, "sole": sole, "torso_rot": torso_rot}
         prev = self.prev_ref
         if prev is None:
@@ -235,7 +393,8 @@ class Tracker:
         landing = ref_c & ~on_ground & (low < LANDING_HEIGHT)
         sup_feet = stance | landing
         contact = stance.copy()
-        lifting = on_ground & ~stance
+        self.released &= ~ref_c
+        lifting = on_ground & ~stance & ~self.released
         if lifting.any() and sup_feet.any():
             com_act = pin.centerOfMass(m, d, q, v)
             vcom = d.vcom[0]
@@ -243,7 +402,10 @@ class Tracker:
             cp = com_act[:2] + vcom[:2] / omega
             poly = pts[np.repeat(sup_feet, 4), :2]
             if not (_inside(cp, poly, LIFT_MARGIN) and _inside(com_act[:2], poly, LIFT_MARGIN)):
-                contact |= lifting
+                if self.preview_steps and self._capturable_step(cp, omega, poly, lifting, act_feet):
+                    self.released |= lifting
+                else:
+                    contact |= lifting
         # Reference-to-robot offset from the feet both stand on (a foot the reference has already
         # moved but the robot still holds down would drag the whole reference with it), rate
         # limited so that a change of the stance set does not make every target jump.
@@ -252,6 +414,19 @@ class Tracker:
             act_c = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(act_feet, basis) if c], axis=0)
             ref_cc = np.mean([(f.rotation @ SOLE_CENTER + f.translation)[:2] for f, c in zip(info["feet"], basis) if c], axis=0)
             want = act_c - ref_cc
+            if self.pivot_follow and self.offset_xy is not None:
+                # Heading error of the stance feet, applied once per frame in step().
+                yaw_err = wrap(mean_yaw([yaw_of(f.rotation) for f, c in zip(act_feet, basis) if c])
+                               - mean_yaw([yaw_of(f.rotation) for f, c in zip(info["feet"], basis) if c]))
+                self.pivot_request = (yaw_err, act_c.copy())
+            elif self.pivot_cancel and self.offset_xy is not None and prev is not info:
+                # The reference's own turn of its stance feet this frame (a pivot), undone
+                # about the robot's stance centre once per frame in step().
+                turn = wrap(mean_yaw([yaw_of(f.rotation) for f, c in zip(info["feet"], basis) if c])
+                            - mean_yaw([yaw_of(f.rotation) for f, c in zip(prev["feet"], basis) if c])
+                            - self.applied_dpsi)  # prev was turned by the heading offset before this frame's step
+                if abs(turn) > PIVOT_MIN_RATE * self.dt_frame:
+                    self.pivot_request = (-turn, act_c.copy())
             if self.offset_xy is None:
                 self.offset_xy = want
             else:
@@ -278,6 +453,11 @@ class Tracker:
             com[:2] = _clamp_to_polygon(com[:2], pts[np.repeat(sup_feet, 4), :2], POLYGON_MARGIN)
         elif contact.any():
             com[:2] = _clamp_to_polygon(com[:2], pts[active, :2], POLYGON_MARGIN)
+        if self.in_flight and self.hold_centred and sup_feet.any():
+            # Option (off): hold through a reference flight centred over the feet rather than
+            # at the takeoff frame's CoM, which is already moving off them (asap_CR7_level2
+            # waits out its flight 2 cm behind its toes); it did not save asap_CR7_level2.
+            com[:2] = pts[np.repeat(sup_feet, 4), :2].mean(axis=0)
         if np.linalg.norm(com[:2] - com_free) > 1e-9:
             # A clamped target sits still on the polygon's boundary: the reference's CoM
             # velocity (a step the robot has not taken yet) would put the capture-point
@@ -319,6 +499,41 @@ class Tracker:
         )
         return target, contact
 
+    def _capturable_step(self, cp, omega, poly, lifting, act_feet) -> bool:
+        """Whether the foot the reference lifts may go now: the step is capturable.
+
+        From the preview, the reference puts the lifting foot back down ``T`` s from now at
+        a known place (rotated and shifted like every target). With the CoP held at the
+        stance-foot point nearest the capture point ``xi``, the LIPM capture point at
+        touchdown is ``p + (xi - p) exp(omega T)``; the foot may lift when that point is
+        inside the support after touchdown (stance foot plus landing foot, LIFT_MARGIN
+        inside); a landing place beyond SWING_SPEED x T is moved back within that reach.
+        v3 let a foot lift only once the capture point was inside the stance foot, which a
+        walking gait never satisfies (its capture point runs ahead of the stance foot):
+        gmt_basic_walk never lifted a foot and fell forward over its held feet.
+        """
+        if self.future is None or int(lifting.sum()) != 1:
+            return False
+        k = int(np.argmax(lifting))
+        t = self.frame
+        ahead = self.future["contact"][t + 1: t + 1 + PREVIEW_FRAMES, k]
+        if not ahead.any():
+            return False
+        frames = int(np.argmax(ahead)) + 1
+        T = frames * self.dt_frame
+        c, s = np.cos(self.yaw_offset), np.sin(self.yaw_offset)
+        Rz = np.array([[c, -s], [s, c]])
+        land = self.future["corners"][t + frames, k][:, :2] @ Rz.T + (self.offset_xy if self.offset_xy is not None else 0.0)
+        here = (act_feet[k].rotation @ sim.SOLE_POINTS.T).T[:, :2].mean(axis=0) + act_feet[k].translation[:2]
+        # The swing target moves toward the reference at SWING_SPEED: a landing place further
+        # than that reaches is where the foot will actually be at touchdown.
+        step = land.mean(axis=0) - here
+        reach = SWING_SPEED * T + SWING_REACH_SLACK
+        land = land - step * max(0.0, 1.0 - reach / max(np.linalg.norm(step), 1e-12))
+        p = _clamp_to_polygon(cp, poly, 0.0)
+        xi_T = p + (cp - p) * np.exp(omega * T)
+        return _inside(xi_T, np.vstack([poly, land]), LIFT_MARGIN)
+
     def _dcm_law(self, q, v, com_t, vcom_t, pts, active) -> np.ndarray:
         """Horizontal CoM acceleration (2,) m/s^2 from a capture-point (DCM) law.
 
@@ -348,8 +563,14 @@ class Tracker:
         d = self.mj_data
         return TrackerState(
             q=d.qpos.copy(), qvel=d.qvel.copy(), frame=self.frame, fallen=bool(self.fallen),
-            saturation=float(sat), qp_failures=int(fails), contact=contact.copy(),
+            saturation=float(sat), qp_failures=int(fails), contact=contact.copy(), flight=bool(self.in_flight),
         )
+
+
+def _smoothstep(x: float) -> float:
+    """0 at x <= 0, 1 at x >= 1, C1 in between (3 x^2 - 2 x^3)."""
+    x = min(max(float(x), 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
 
 
 def _limit_lean(R: np.ndarray, max_lean: float) -> np.ndarray:
@@ -422,6 +643,7 @@ class TrackResult:
         reference: the 50 fps, ground-aligned reference actually tracked (T frames).
         saturation: (T_e,) per-frame fraction of torque samples at the effort limit.
         contact: (T_e, 2) contact flags the controller used.
+        flight: (T_e,) frames in a reference flight phase (the robot held its takeoff stance).
         qp_failures: QP solves that did not converge.
         wall_s: wall-clock seconds of the rollout.
     """
@@ -431,8 +653,13 @@ class TrackResult:
     reference: dict
     saturation: np.ndarray
     contact: np.ndarray
+    flight: np.ndarray
     qp_failures: int
     wall_s: float
+
+    @property
+    def flight_frames(self) -> int:
+        return int(np.sum(self.flight))
 
     @property
     def success(self) -> bool:
@@ -450,7 +677,7 @@ class TrackResult:
 
 
 def track(reference: dict, seconds: float | None = None, ground_align: bool = True,
-          qp_every: int = 2, gains: Gains | None = None) -> TrackResult:
+          qp_every: int = 2, gains: Gains | None = None, **tracker_options) -> TrackResult:
     """Track a whole reference in closed loop and score it.
 
     Args:
@@ -459,6 +686,7 @@ def track(reference: dict, seconds: float | None = None, ground_align: bool = Tr
         ground_align: shift the clip so its feet touch the floor (see :func:`reference.ground_align`).
         qp_every: physics steps between QP solves.
         gains: controller gains.
+        tracker_options: further :class:`Tracker` keyword arguments (ablations, e.g. ``flight_hold=False``).
 
     Returns:
         :class:`TrackResult`; the rollout stops at the first frame below 0.3 m.
@@ -475,19 +703,21 @@ def track(reference: dict, seconds: float | None = None, ground_align: bool = Tr
     T = ref["joint_pos"].shape[0]
     frames = [np.concatenate([ref["root_pos"][t], ref["root_quat_wxyz"][t], ref["joint_pos"][t]]) for t in range(T)]
     t0 = time.perf_counter()
-    tr = Tracker(qp_every=qp_every, gains=gains)
+    tr = Tracker(qp_every=qp_every, gains=gains, **tracker_options)
     tr.reset(frames[0], ground_align=True)
+    tr.set_preview(frames)
     ref["root_pos"] = ref["root_pos"] + np.array([0.0, 0.0, tr.z_offset])
-    qs, sats, contacts, fails = [], [], [], 0
+    qs, sats, contacts, flights, fails = [], [], [], [], 0
     for t in range(T):
         st = tr.step(frames[t])
         qs.append(st.q)
         sats.append(st.saturation)
         contacts.append(st.contact)
+        flights.append(st.flight)
         fails += st.qp_failures
         if st.fallen:
             break
     qs = np.array(qs)
     executed = {"joint_pos": qs[:, 7:], "root_pos": qs[:, :3], "root_quat_wxyz": qs[:, 3:7]}
     metrics = tracking_metrics(executed, ref, saturation=np.array(sats))
-    return TrackResult(metrics, executed, ref, np.array(sats), np.array(contacts), fails, time.perf_counter() - t0)
+    return TrackResult(metrics, executed, ref, np.array(sats), np.array(contacts), np.array(flights, bool), fails, time.perf_counter() - t0)
