@@ -49,15 +49,17 @@ LABELS = {
 }
 
 
-def concurrent_like(monitor, parts: int):
-    """A ConcurrentInstabilityMonitor with ``monitor``'s settings."""
+def monitor_like(monitor, *, concurrent: bool, parts: int, method=None):
+    """A Stage 2 monitor with ``monitor``'s settings: concurrent or serial, optionally another method."""
+    from flowguard.instability import InstabilityMonitor
     from flowguard.instability_async import ConcurrentInstabilityMonitor
 
     s = monitor.sensitivity
-    return ConcurrentInstabilityMonitor(
-        tau_stab=monitor.tau_stab, probe_time=monitor.probe_time, num_probes=monitor.num_probes, method=s.method,
-        seed=s.seed, delta=s.delta, dtype=s.dtype, parts=parts,
-    )
+    kwargs = dict(tau_stab=monitor.tau_stab, probe_time=monitor.probe_time, num_probes=monitor.num_probes,
+                  method=method or s.method, seed=s.seed, delta=s.delta, dtype=s.dtype)
+    if concurrent:
+        return ConcurrentInstabilityMonitor(parts=parts, **kwargs)
+    return InstabilityMonitor(**kwargs)
 
 
 def main() -> None:
@@ -67,7 +69,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--setups", default="serial1,serial2,concurrent2",
                         help=f"comma-separated, from {', '.join(SETUPS)}")
-    parser.add_argument("--parts", type=int, default=2, help="probe chunks of the concurrent monitor")
+    parser.add_argument("--parts", type=int, default=1,
+                        help="probe chunks of the concurrent monitor (1 suits a generator that probes before its forward)")
+    parser.add_argument("--method", default=None,
+                        help="force Stage 2's method (e.g. forward-diff: half the evaluations, less accurate); "
+                             "default: the configured one (auto)")
     parser.add_argument("--estimate", action="store_true", help="critical-path model from thread CPU times (see above)")
     args = parser.parse_args()
     if args.estimate:
@@ -89,8 +95,9 @@ def main() -> None:
         threads, concurrent = SETUPS[name]
         torch.set_num_threads(threads)
         gate = default_gate(app_dir=ROOT)
-        if concurrent:
-            gate.instability = concurrent_like(gate.instability, args.parts)
+        if concurrent or args.method:
+            gate.instability = monitor_like(gate.instability, concurrent=concurrent, parts=args.parts,
+                                            method=args.method)
         if args.generator == "reference":
             generator = load_generator({"factory": "examples.safeflow:load_pretrained",
                                         "kwargs": {"variant": args.variant, "num_threads": None}}, app_dir=ROOT)
@@ -129,7 +136,8 @@ def main() -> None:
         ratio = f"{med / np.median(base):.2f}x" if base is not None else ""
         return f"| {text} | {med:.3f} | {p99:.3f} | {ratio} |"
 
-    print(f"Gate overhead, {label}, {args.steps} steps per set-up, set-ups interleaved step by step\n")
+    print(f"Gate overhead, {label}, {args.steps} steps per set-up, set-ups interleaved step by step; "
+          f"Stage 2 method {args.method or 'as configured'}, {args.parts} chunk(s) when concurrent\n")
     for name, run in runs.items():
         bare, gated = run["bare"], run["gated"]
         print(f"**{LABELS[name]}**\n")
