@@ -57,6 +57,7 @@ class Gains:
     w_post_upper: float = 3.0
     w_reg_a: float = 1e-4
     w_reg_f: float = 1e-5
+    w_ang: float = 200.0  # weight of the centroidal angular-momentum task (jump takeoff only)
     k_contact: float = 20.0  # 1/s, damping of residual contact-foot velocity
     kp_flat: float = 100.0  # 1/s^2, rotates a contact foot flat onto the floor
 
@@ -161,8 +162,21 @@ class WholeBodyQP:
 
         ddc = g.kp_com * (target.com - com) + g.kd_com * (target.vcom - vcom)
         if target.com_acc is not None:
-            ddc[:2] = target.com_acc  # capture-point law from the tracker (CoP-feasible)
-        task(Jcom, ddc - com_drift, np.array([g.w_com, g.w_com, g.w_com_z]))
+            # (2,): capture-point law from the tracker (CoP-feasible); (3,): the whole CoM
+            # acceleration (jump takeoff and landing, see Tracker flight="jump").
+            ddc[: len(target.com_acc)] = target.com_acc
+        if not target.contact.any():
+            # Ballistic flight: with no contact force the floating-base rows already fix the
+            # CoM acceleration to gravity; a CoM task could only be met by nothing and would
+            # only bias the internal motion.
+            ddc = None
+        else:
+            w_z = g.w_com_z if target.w_com_z is None else target.w_com_z
+            task(Jcom, ddc - com_drift, np.array([g.w_com, g.w_com, w_z]))
+        if target.dL is not None:
+            # Rate of the centroidal angular momentum (N m): Ag_ang a + dAg_ang v = dL.
+            pin.computeCentroidalMapTimeVariation(m, d, q, v)
+            task(d.Ag[3:], target.dL - d.dAg[3:] @ v, g.w_ang)
 
         # Pelvis and torso orientation: tracking the torso too lets the hips carry the
         # trunk instead of the weak (35 N m) waist roll/pitch motors.
@@ -294,7 +308,15 @@ class Target:
         points: (8,) bool, sole corners (left 4, right 4) touching the floor; only these
             may carry force.
         com_acc: (2,) horizontal CoM acceleration (m/s^2) to track instead of the PD on
-            ``com``/``vcom`` (the tracker's capture-point law); None: PD.
+            ``com``/``vcom`` (the tracker's capture-point law), or (3,) the whole CoM
+            acceleration; None: PD.
+        w_com_z: weight of the vertical CoM task (None: ``Gains.w_com_z``).
+        dL: (3,) desired rate of the centroidal angular momentum (N m), tracked with
+            ``Gains.w_ang``; None: no angular-momentum task.
+
+    With no foot in contact the QP is a ballistic flight: no contact force, so its
+    floating-base rows make the centroidal momentum change by gravity only, and the CoM
+    task is dropped.
     """
 
     q: np.ndarray
@@ -309,3 +331,5 @@ class Target:
     contact: np.ndarray
     points: np.ndarray
     com_acc: np.ndarray | None = None
+    w_com_z: float | None = None
+    dL: np.ndarray | None = None

@@ -32,7 +32,8 @@ QUASI_STATIC = (
     "asap_APT_level1", "asap_APT_level2", "asap_Bolt_level1", "asap_TigerWoods_level1", "gmt_dance",
 )
 FIELDS = ("clip", "quasi_static", "held_out", "success", "fall_frame", "frames", "e_mpjpe_mm", "e_gmpjpe_mm",
-          "e_dof_deg", "torque_saturation_rate", "qp_failures", "flight_frames", "wall_s", "sim_s")
+          "e_dof_deg", "torque_saturation_rate", "qp_failures", "flight_frames", "airborne_frames",
+          "ref_airborne_frames", "wall_s", "sim_s")
 
 
 def default_motions_dir() -> Path:
@@ -50,7 +51,8 @@ def _one(path: str, options: dict | None = None) -> dict:
     try:
         res = track(load_clip(path), **(options or {}))
         row = res.summary()
-        row.update(flight_frames=res.flight_frames, sim_s=round(len(res.saturation) * 0.02, 2))
+        row.update(flight_frames=res.flight_frames, airborne_frames=res.airborne_frames,
+                   ref_airborne_frames=res.ref_airborne_frames, sim_s=round(len(res.saturation) * 0.02, 2))
     except Exception as e:  # noqa: BLE001 - one bad clip must not stop the table; it is reported
         row = {"success": False, "fall_frame": None, "frames": 0, "error": f"{type(e).__name__}: {e}"}
     row.update(clip=name, quasi_static=name in QUASI_STATIC, held_out=name in held_out())
@@ -93,18 +95,19 @@ def main(argv=None) -> int:
     ap.add_argument("--motions", type=Path, default=default_motions_dir())
     ap.add_argument("--out", type=Path, default=Path("tracker_clips.csv"))
     ap.add_argument("--procs", type=int, default=2)
-    ap.add_argument("--option", action="append", default=[], metavar="NAME=0|1",
-                    help="a boolean Tracker option for an ablation, e.g. flight_hold=0 (repeatable)")
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                    help="a Tracker option: NAME=0|1 for a boolean (ablations, e.g. flight_hold=0) or "
+                         "NAME=WORD for a mode (e.g. flight=jump); repeatable")
     ap.add_argument("--only", choices=("all", "quasi", "tuning", "heldout"), default="all",
                     help="tuning: every clip except the held-out ones; heldout: only those")
     args = ap.parse_args(argv)
     options = {}
     for item in args.option:
         name, _, value = item.partition("=")
-        if value not in ("0", "1") or not name.isidentifier():
-            print(f"--option must look like NAME=0 or NAME=1; got {item!r}", file=sys.stderr)
+        if not name.isidentifier() or not (value in ("0", "1") or value.isidentifier()):
+            print(f"--option must look like NAME=0, NAME=1 or NAME=WORD; got {item!r}", file=sys.stderr)
             return 2
-        options[name] = value == "1"
+        options[name] = (value == "1") if value in ("0", "1") else value
     if not args.motions.is_dir():
         print(f"motions folder {args.motions} not found; set FLOWGUARD_MOTIONS", file=sys.stderr)
         return 2

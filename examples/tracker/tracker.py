@@ -41,6 +41,20 @@ PIVOT_MIN_RATE = 1.0  # rad/s, slower stance-foot turns of the reference are lef
 LANDING_BLEND_FRAMES = 15  # frames (0.3 s) over which joint targets go from the held takeoff pose to the reference
 PREVIEW_FRAMES = 25  # frames (0.5 s) of the reference looked ahead for a foot's next touchdown
 SWING_REACH_SLACK = 0.05  # m, a swing foot may land this much beyond SWING_SPEED x time to touchdown
+FLIGHT_MODES = ("hold", "jump")
+GRAVITY = 9.81  # m/s^2
+PUSH_FRAMES = 10  # frames (0.2 s) before a reference takeoff in which the CoM velocity is driven to the takeoff velocity
+K_PUSH = 10.0  # 1/s, CoM velocity gain of the takeoff push
+K_MOMENTUM = 10.0  # 1/s, centroidal angular-momentum gain of the takeoff push
+TAKEOFF_MIN_VZ = 0.25  # m/s, slower upward CoM at the reference takeoff: the jump is given up (v4 hold)
+MAX_TAKEOFF_VXY = 0.8  # m/s, horizontal takeoff speed asked at most (asap_jump_forward_level5's arc needs 2.4)
+MAX_TAKEOFF_VZ = 1.6  # m/s, vertical takeoff speed asked at most (a 13 cm CoM rise)
+PEAK_DROP = 0.05  # m/s, a pushing CoM this much slower than its peak upward speed takes off
+LEAVE_TIMEOUT = 5  # frames: feet released for takeoff that never left the floor count as landed
+LAND_FRAMES = 8  # frames (0.16 s) of landing impedance after a touchdown
+KP_LAND, KD_LAND = 40.0, 25.0  # 1/s^2, 1/s: CoM height PD of the landing (damping ratio ~2)
+LANDING_CAPTURE = 1.0  # fraction of the capture-point offset c_dot / omega the landing feet are moved by
+AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off the floor
 
 
 @dataclass(frozen=True)
@@ -55,8 +69,10 @@ class TrackerState:
         saturation: fraction of (physics step, joint) samples at the torque limit in this frame.
         qp_failures: QP solves that did not converge in this frame.
         contact: (2,) left/right contact used by the controller at the end of the frame.
-        flight: the reference is in a flight phase on this frame (the robot holds its takeoff
-            stance instead, see :mod:`.schedule`).
+        flight: the reference is in a flight phase on this frame and the robot holds its
+            takeoff stance instead (``flight="hold"``, or a jump given up), see :mod:`.schedule`.
+        airborne: both of the robot's feet are off the floor (lowest sole point above
+            AIRBORNE_HEIGHT) at the end of the frame.
     """
 
     q: np.ndarray
@@ -67,6 +83,7 @@ class TrackerState:
     qp_failures: int
     contact: np.ndarray
     flight: bool = False
+    airborne: bool = False
 
 
 class Tracker:
@@ -75,9 +92,20 @@ class Tracker:
     Args:
         qp_every: physics steps between QP solves (1 = 500 Hz QP, 10 = 50 Hz).
         gains: controller gains.
-        flight_hold: during a reference flight phase hold the takeoff stance and re-anchor
-            the reference on the robot's feet (heading and position) at landing (v4);
-            False: v3 behaviour (the airborne reference is tracked with the feet held down).
+        flight_hold: handle reference flight phases (``flight``) and re-anchor the reference
+            on the robot's feet (heading and position) at landing (v4); False: v3 behaviour
+            (the airborne reference is tracked with the feet held down).
+        flight: what the robot does in a reference flight phase. ``"hold"`` (v4, default):
+            it stands on its takeoff stance. ``"jump"`` (v5): it jumps. In the PUSH_FRAMES
+            before the reference takeoff (known from the preview, :meth:`set_preview`) the
+            CoM velocity is driven to the ballistic takeoff velocity of the reference's flight
+            and the centroidal angular momentum to the reference's; at the takeoff the feet are
+            released (no contact rows: the QP's momentum changes by gravity only) and track the
+            reference's feet relative to the CoM, the landing pose once falling; the first foot
+            on the floor (sensor) starts LAND_FRAMES of landing impedance (CoM height PD with
+            damping ratio ~2, horizontal capture point to rest) and the reference is re-anchored
+            on the landing feet. A robot whose CoM is not rising at TAKEOFF_MIN_VZ at the
+            takeoff, or without a preview, holds as in ``"hold"``.
         preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
             capturable; False (default): only once the capture point is inside the stance
             foot (v3). Tried in v4 and left off: it broke walking clips (README).
@@ -92,13 +120,19 @@ class Tracker:
 
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
-                 landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False):
+                 landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False,
+                 flight: str = "hold"):
         import mujoco
         import pinocchio as pin
 
         if not 1 <= qp_every <= PHYSICS_PER_FRAME:
             raise ValueError(f"qp_every must be in [1, {PHYSICS_PER_FRAME}]; got {qp_every}")
+        if flight not in FLIGHT_MODES:
+            from flowguard.errors import ConfigError
+
+            raise ConfigError(f"flight must be one of {FLIGHT_MODES}; got {flight!r}")
         self.mujoco, self.pin = mujoco, pin
+        self.flight = flight
         self.qp_every = qp_every
         self.flight_hold = bool(flight_hold)
         self.preview_steps = bool(preview_steps)
@@ -165,6 +199,9 @@ class Tracker:
         self.blend = None  # (held joint targets (29,), frames since landing) during a landing transition
         self.future = None  # preview of the reference (see set_preview)
         self.released = np.zeros(2, bool)  # feet let go by the capturability test, until the reference lands them
+        self.jump = None  # flight="jump": the jump in progress (see _jump_phase)
+        self.jumps = []  # flight="jump": the reference's flights, from the preview
+        self.anchor_pending = False  # a touchdown asks to re-anchor the reference at the next frame
         return self._state(0.0, 0, np.ones(2, bool))
 
     def set_preview(self, frames) -> None:
@@ -177,7 +214,7 @@ class Tracker:
         """
         saved = self.prev_ref
         self.prev_ref = None
-        contact, corners = [], []
+        contact, corners, sole, com, ang, raw = [], [], [], [], [], []
         try:
             for f in frames:
                 qpos = self._frame_qpos(f)
@@ -186,9 +223,60 @@ class Tracker:
                 self.prev_ref = info
                 contact.append(info["contact"])
                 corners.append([(M.rotation @ sim.SOLE_POINTS.T).T + M.translation for M in info["feet"]])
+                sole.append(info["sole"])
+                com.append(info["com"])
+                raw.append(qpos)
+                if self.flight == "jump":
+                    ang.append(self.pin.computeCentroidalMomentum(self.pin_model, self.ref_data, info["q"], info["v"]).angular.copy())
         finally:
             self.prev_ref = saved
-        self.future = {"contact": np.array(contact, bool), "corners": np.array(corners)}
+        self.future = {"contact": np.array(contact, bool), "corners": np.array(corners), "sole": np.array(sole),
+                       "com": np.array(com), "frames": np.array(raw)}
+        self.jumps = self._preview_jumps(np.array(ang)) if self.flight == "jump" else []
+
+    def _preview_jumps(self, ang: np.ndarray) -> list[dict]:
+        """The reference's flights that land, from the preview, with their ballistic takeoff.
+
+        Each: ``air`` first frame with both soles off the floor, ``td`` first frame after it
+        with a sole down again, ``land`` frame on which the schedule ends the flight; ``v0``
+        (3,) m/s the takeoff CoM velocity of the ballistic arc from the reference CoM at
+        ``air`` to the one at ``td`` (retargeted flights are not ballistic themselves; this
+        is the momentum the robot must leave with to cover them); ``L0`` (3,) N m s the
+        reference's mean centroidal angular momentum over the flight. Reference (not yet
+        re-anchored) frame.
+        """
+        fut = self.future
+        up = np.all(fut["sole"] >= REF_CONTACT_HEIGHT, axis=1)
+        sched = FlightSchedule()
+        jumps, start = [], None
+        for t in range(len(up)):
+            was = sched.in_flight
+            in_flight, landed = sched.update(fut["contact"][t], airborne=fut["sole"][t] >= REF_CONTACT_HEIGHT)
+            if in_flight and not was:
+                start = t
+            if landed and start is not None:
+                air = start
+                while air > 0 and up[air - 1]:
+                    air -= 1
+                td = air + 1
+                while td < t and up[td]:
+                    td += 1
+                T = (td - air) * self.dt_frame
+                dc = fut["com"][td] - fut["com"][air]
+                v0 = dc / T
+                v0[2] += 0.5 * GRAVITY * T
+                # What the G1 can push off with: pushing the CoM sideways with the feet planted
+                # also pitches the body (asap_jump_forward_level5 took off at 1 m/s with
+                # -2.3 N m s of pitch momentum and landed on its face).
+                vxy = np.linalg.norm(v0[:2])
+                if vxy > MAX_TAKEOFF_VXY:
+                    v0[:2] *= MAX_TAKEOFF_VXY / vxy
+                v0[2] = min(v0[2], MAX_TAKEOFF_VZ)
+                L0 = ang[air:td].mean(axis=0) if len(ang) else np.zeros(3)
+                jumps.append({"air": air, "td": td, "land": t, "v0": v0, "L0": L0})
+            if not in_flight:
+                start = None if not sched.in_flight else start
+        return jumps
 
     def step(self, ref_frame) -> TrackerState:
         """Track one 50 Hz reference frame (10 physics steps).
@@ -204,6 +292,8 @@ class Tracker:
             self.pivot_request = None
         self.applied_dpsi = wrap(self.yaw_offset - psi_before)
         self._dz_before_frame = self.penetration_dz
+        if self.anchor_pending:
+            self._anchor_after_touchdown(qpos_ref)
         info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos_ref, self.yaw_offset)), lift_penetration=True)
         prev = self.prev_ref or info
         self.prev_ref = info
@@ -238,6 +328,10 @@ class Tracker:
             d.ctrl[:] = np.clip(tau, -self.tau_lim, self.tau_lim)
             self.mujoco.mj_step(m, d)
         self.fallen = self.fallen or d.qpos[2] < FALL_HEIGHT or not np.all(np.isfinite(d.qpos))
+        if self.jump is not None and self.jump["phase"] == "land":
+            self.jump["land_frames"] += 1
+            if self.jump["land_frames"] >= LAND_FRAMES and self.frame >= self.jump["j"]["land"]:
+                self.jump = None
         return self._state(sat / (PHYSICS_PER_FRAME * 29), fails, contact)
 
     # -- internals -----------------------------------------------------------
@@ -285,6 +379,12 @@ class Tracker:
             self.offset_xy = None
         if landed and self.hold_info is not None and self.landing_blend:
             self.blend = (self.hold_info["q"][7:].copy(), 0)
+        if self.flight == "jump":
+            jumped = self._jump_phase(info, prev)
+            if jumped is not None:
+                if info["contact"].any() and not in_flight:
+                    self.hold_info = info
+                return jumped
         if in_flight and self.hold_info is not None:
             self.in_flight = True
             h = self.hold_info
@@ -305,6 +405,177 @@ class Tracker:
             info["q"][7:] = q_hold + w1 * (info["q"][7:] - q_hold)
             self.blend = None if k + 1 >= LANDING_BLEND_FRAMES else (q_hold, k + 1)
         return info, prev
+
+    # -- jumps (flight="jump") ---------------------------------------------
+    def _jump_phase(self, info, prev):
+        """Reference info of this frame for a jump, or None where the v4 schedule decides.
+
+        Phases of ``self.jump``: ``push`` (PUSH_FRAMES before the reference takeoff; the CoM
+        law is :meth:`_push_law`), ``air`` (feet released at the takeoff if the CoM rises at
+        TAKEOFF_MIN_VZ or more, until a foot touches the floor: :meth:`_air_target`), ``land``
+        (LAND_FRAMES of :meth:`_land_law`; the reference's landing frame is held until the
+        reference lands too).
+        """
+        t = self.frame + 1
+        if self.jump is None:
+            for j in self.jumps:
+                if j["air"] - PUSH_FRAMES <= t < j["air"]:
+                    self.jump = {"j": j, "phase": "push", "left": False, "since": t, "land_frames": 0}
+                    break
+        if self.jump is None:
+            return None
+        J = self.jump
+        j = J["j"]
+        if J["phase"] == "push" and t >= j["air"]:
+            vz = self._com_state()[1][2]
+            if vz < TAKEOFF_MIN_VZ:
+                self.jump = None  # not rising: hold through the flight as "hold" does
+                return None
+            J.update(phase="air", since=t)
+        if J["phase"] == "air":
+            if t < j["land"] and self._com_state()[1][2] < 0.0:
+                held = self._landing_info(j)  # falling: legs prepare the landing pose
+                return held, held
+            return info, prev
+        if J["phase"] == "land" and t < j["land"]:
+            held = self._landing_info(j)
+            return held, held
+        return info, prev
+
+    def _com_state(self):
+        """Actual CoM position and velocity (3,), (3,) from the MuJoCo state."""
+        q = sim.mj_to_pin_q(self.mj_data.qpos)
+        v = sim.mj_to_pin_v(self.mj_data.qpos, self.mj_data.qvel)
+        c = self.pin.centerOfMass(self.pin_model, self.qp.data, q, v).copy()
+        return c, self.qp.data.vcom[0].copy()
+
+    def _landing_info(self, j) -> dict:
+        """The reference's landing frame (re-anchored like every frame), at rest, both feet in stance."""
+        saved = self.prev_ref
+        self.prev_ref = None
+        try:
+            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(self.future["frames"][j["land"]], self.yaw_offset)))
+        finally:
+            self.prev_ref = saved
+        info["contact"] = np.ones(2, bool)
+        return info
+
+    def _anchor_after_touchdown(self, qpos_ref) -> None:
+        """Re-anchor the reference on the robot's landed feet (heading and position), as at a v4 landing.
+
+        Against the reference's landing frame while the reference is still in the air, else
+        against this frame.
+        """
+        self.anchor_pending = False
+        j = self.jump["j"] if self.jump is not None else None
+        qpos = self.future["frames"][j["land"]] if (j is not None and self.frame + 1 < j["land"]) else qpos_ref
+        pin, m, d = self.pin, self.pin_model, self.qp.data
+        pin.framesForwardKinematics(m, d, sim.mj_to_pin_q(self.mj_data.qpos))
+        act = mean_yaw([yaw_of(d.oMf[fid].rotation) for fid in self.foot_ids])
+        saved = self.prev_ref
+        self.prev_ref = None
+        ref = mean_yaw([yaw_of(f.rotation) for f in self._reference_info(sim.mj_to_pin_q(rotate_frame_z(qpos, self.yaw_offset)))["feet"]])
+        self.prev_ref = saved
+        self.yaw_offset = wrap(self.yaw_offset + act - ref)
+        self.prev_ref = None  # no velocity from the heading change itself
+        self.offset_xy = None
+
+    def _turn(self, x: np.ndarray) -> np.ndarray:
+        """A vector (3,) of the reference turned by the heading offset (re-anchoring)."""
+        c, s = np.cos(self.yaw_offset), np.sin(self.yaw_offset)
+        return np.array([c * x[0] - s * x[1], s * x[0] + c * x[1], x[2]])
+
+    def _push_law(self, q, v, u):
+        """Takeoff push: CoM acceleration (3,) m/s^2 and angular-momentum rate (3,) N m.
+
+        The desired CoM velocity blends over the PUSH_FRAMES from the reference's (backward
+        difference, so no flight frame leaks in) to the ballistic takeoff velocity ``v0`` at
+        the reference takeoff; the angular momentum ramps to the reference's flight momentum
+        ``L0``.
+        Friction, unilateral contact and torque limits stay hard rows of the QP: what they do
+        not allow is simply not realised.
+        """
+        j = self.jump["j"]
+        t0 = j["air"] - PUSH_FRAMES
+        t = self.frame + u
+
+        com = self.future["com"]
+
+        def v_des(tt):
+            s = float(np.clip((tt - t0) / PUSH_FRAMES, 0.0, 1.0))
+            k = int(np.clip(round(tt), 1, j["air"] - 1))
+            v_ref = self._turn(com[k] - com[k - 1]) / self.dt_frame
+            return (1.0 - s) * v_ref + s * self._turn(j["v0"]), s
+
+        vd, s = v_des(t)
+        vd1, _ = v_des(t + 1)
+        pin, m, d = self.pin, self.pin_model, self.qp.data
+        pin.centerOfMass(m, d, q, v)
+        ddc = (vd1 - vd) / self.dt_frame + K_PUSH * (vd - d.vcom[0])
+        L = pin.computeCentroidalMomentum(m, d, q, v).angular
+        # Only the spin about the vertical is taken from the reference: roll/pitch momentum
+        # makes the body tumble in the air and land tilted; the robot leaves with none.
+        L_des = np.array([0.0, 0.0, s * j["L0"][2]])
+        dL = K_MOMENTUM * (L_des - L)
+        return ddc, dL
+
+    def _land_law(self, q, v, com_t, pts, active) -> np.ndarray:
+        """Landing impedance: CoM acceleration (3,) m/s^2.
+
+        Height: PD to the reference landing height with damping ratio ~2 (KP_LAND, KD_LAND)
+        instead of the stiff, lightly weighted PD of standing; horizontal: the capture point
+        is brought to rest over the support (capture-point law with zero target velocity).
+        """
+        pin, m, d = self.pin, self.pin_model, self.qp.data
+        c = pin.centerOfMass(m, d, q, v).copy()
+        dc = d.vcom[0].copy()
+        ddc = np.zeros(3)
+        ddc[:2] = self._dcm_law(q, v, com_t, np.zeros(3), pts, active)
+        ddc[2] = KP_LAND * (com_t[2] - c[2]) - KD_LAND * dc[2]
+        return ddc
+
+    def _air_target(self, q, v, info, act_feet, low):
+        """QP targets in the robot's flight: no contact, feet placed relative to the CoM.
+
+        The reference's feet, pelvis and torso are taken relative to the reference CoM and
+        heading and put on the robot's CoM and heading (its heading in the air is set by its
+        angular momentum, not by the reference's). A touchdown (a foot on the floor after
+        both left it, or feet that never left within LEAVE_TIMEOUT frames) ends the flight.
+        """
+        pin, m, d = self.pin, self.pin_model, self.qp.data
+        J = self.jump
+        on_ground = low < ACT_CONTACT_HEIGHT
+        if not on_ground.any():
+            J["left"] = True
+        if (J["left"] and on_ground.any()) or (not J["left"] and self.frame - J["since"] >= LEAVE_TIMEOUT):
+            J.update(phase="land", land_frames=0)
+            self.anchor_pending = True
+            self.offset_xy = None
+            self.swing_cmd = [None, None]
+            return None
+        c = pin.centerOfMass(m, d, q, v).copy()
+        dc = d.vcom[0].copy()
+        R_pelvis = d.oMf[self.qp.pelvis_id].rotation
+        R_ref = pin.Quaternion(info["q"][3:7]).normalized().toRotationMatrix()
+        dpsi = wrap(yaw_of(R_pelvis) - yaw_of(R_ref))
+        Rz = pin.rpy.rpyToMatrix(0.0, 0.0, dpsi)
+        foot_pos = np.array([c + Rz @ (f.translation - info["com"]) for f in info["feet"]])
+        if dc[2] < 0.0:
+            # Falling: the feet go under the capture point of the landing, c + c_dot / omega,
+            # so that the robot lands with its horizontal momentum capturable by the stance.
+            omega = np.sqrt(GRAVITY / max(info["com"][2] - min(f.translation[2] for f in info["feet"]), 0.3))
+            foot_pos[:, :2] += dc[:2] / omega * LANDING_CAPTURE
+        foot_rot = np.array([Rz @ f.rotation for f in info["feet"]])
+        for k in range(2):
+            if info["contact"][k]:
+                foot_rot[k] = pin.rpy.rpyToMatrix(0.0, 0.0, yaw_of(foot_rot[k]))
+        none = np.zeros(2, bool)
+        return Target(
+            q=info["q"], v=info["v"], com=c, vcom=dc,
+            pelvis_rot=Rz @ R_ref, torso_rot=Rz @ _limit_lean(info["torso_rot"], MAX_TORSO_LEAN),
+            foot_pos=foot_pos, foot_rot=foot_rot, foot_vel=np.array([dc, dc]),
+            contact=none, points=np.zeros(8, bool),
+        ), none
 
     # -- helpers -----------------------------------------------------------
     @staticmethod
@@ -383,6 +654,11 @@ class Tracker:
         pts = np.vstack([(f.rotation @ sim.SOLE_POINTS.T).T + f.translation for f in act_feet])  # (8, 3)
         touching = pts[:, 2] < POINT_CONTACT_HEIGHT
         low = np.array([pts[4 * k: 4 * k + 4, 2].min() for k in range(2)])
+        if self.jump is not None and self.jump["phase"] == "air":
+            air = self._air_target(q, v, info, act_feet, low)
+            if air is not None:
+                return air
+            pin.framesForwardKinematics(m, d, q)  # _air_target ran the CoM terms on the same data
         on_ground = low < ACT_CONTACT_HEIGHT
         ref_c = info["contact"]
         stance = on_ground & ref_c
@@ -464,8 +740,28 @@ class Tracker:
             # target outside the support again.
             vcom_t[:2] = 0.0
         com_acc = None
+        w_com_z, dL = None, None
         if contact.any():
             com_acc = self._dcm_law(q, v, com, vcom_t, pts, active)
+            phase = self.jump["phase"] if self.jump is not None else None
+            if phase == "push":
+                # Take off once the legs stop accelerating the CoM (it rises at TAKEOFF_MIN_VZ
+                # or more and is past its peak speed), even before the reference's takeoff:
+                # an extended leg can push no further, holding the feet down would brake.
+                vz = float(pin.centerOfMass(m, d, q, v) is not None and d.vcom[0][2])
+                self.jump["vz_max"] = max(self.jump.get("vz_max", 0.0), vz)
+                if vz >= TAKEOFF_MIN_VZ and vz < self.jump["vz_max"] - PEAK_DROP:
+                    self.jump.update(phase="air", since=self.frame)
+                    return self._target(q, v, prev, info, u)
+                com_acc, dL = self._push_law(q, v, u)
+                w_com_z = self.qp.gains.w_com
+            elif phase == "land" and self.jump["land_frames"] < LAND_FRAMES:
+                com_acc = self._land_law(q, v, com, pts, active)
+                w_com_z = self.qp.gains.w_com
+                # The angular momentum the robot lands with is damped out, not left to the
+                # hip strategy (which otherwise turned it into a slow backward topple).
+                dL = -K_MOMENTUM * pin.computeCentroidalMomentum(m, d, q, v).angular
+            pin.framesForwardKinematics(m, d, q)
         foot_pos = np.array([f.translation + off for f in info["feet"]])
         foot_rot = np.array([f.rotation for f in info["feet"]])
         floor_z = -SOLE_CENTER[2] - 0.003  # foot-frame height of a flat foot pressed on the floor
@@ -496,6 +792,7 @@ class Tracker:
             torso_rot=_limit_lean(info["torso_rot"], MAX_TORSO_LEAN),
             foot_pos=foot_pos, foot_rot=foot_rot,
             foot_vel=foot_vel, contact=contact, points=active, com_acc=com_acc,
+            w_com_z=w_com_z, dL=dL,
         )
         return target, contact
 
@@ -561,9 +858,12 @@ class Tracker:
 
     def _state(self, sat, fails, contact) -> TrackerState:
         d = self.mj_data
+        self.pin.framesForwardKinematics(self.pin_model, self.qp.data, sim.mj_to_pin_q(d.qpos))
+        airborne = all(self._sole_min(self.qp.data, fid) > AIRBORNE_HEIGHT for fid in self.foot_ids)
         return TrackerState(
             q=d.qpos.copy(), qvel=d.qvel.copy(), frame=self.frame, fallen=bool(self.fallen),
             saturation=float(sat), qp_failures=int(fails), contact=contact.copy(), flight=bool(self.in_flight),
+            airborne=bool(airborne),
         )
 
 
@@ -644,6 +944,8 @@ class TrackResult:
         saturation: (T_e,) per-frame fraction of torque samples at the effort limit.
         contact: (T_e, 2) contact flags the controller used.
         flight: (T_e,) frames in a reference flight phase (the robot held its takeoff stance).
+        airborne: (T_e,) frames that ended with both of the robot's feet off the floor.
+        ref_airborne: (T_e,) frames of the reference with both soles >= REF_CONTACT_HEIGHT up.
         qp_failures: QP solves that did not converge.
         wall_s: wall-clock seconds of the rollout.
     """
@@ -656,10 +958,20 @@ class TrackResult:
     flight: np.ndarray
     qp_failures: int
     wall_s: float
+    airborne: np.ndarray | None = None
+    ref_airborne: np.ndarray | None = None
 
     @property
     def flight_frames(self) -> int:
         return int(np.sum(self.flight))
+
+    @property
+    def airborne_frames(self) -> int:
+        return int(np.sum(self.airborne)) if self.airborne is not None else 0
+
+    @property
+    def ref_airborne_frames(self) -> int:
+        return int(np.sum(self.ref_airborne)) if self.ref_airborne is not None else 0
 
     @property
     def success(self) -> bool:
@@ -707,17 +1019,20 @@ def track(reference: dict, seconds: float | None = None, ground_align: bool = Tr
     tr.reset(frames[0], ground_align=True)
     tr.set_preview(frames)
     ref["root_pos"] = ref["root_pos"] + np.array([0.0, 0.0, tr.z_offset])
-    qs, sats, contacts, flights, fails = [], [], [], [], 0
+    qs, sats, contacts, flights, airs, fails = [], [], [], [], [], 0
     for t in range(T):
         st = tr.step(frames[t])
         qs.append(st.q)
         sats.append(st.saturation)
         contacts.append(st.contact)
         flights.append(st.flight)
+        airs.append(st.airborne)
         fails += st.qp_failures
         if st.fallen:
             break
     qs = np.array(qs)
     executed = {"joint_pos": qs[:, 7:], "root_pos": qs[:, :3], "root_quat_wxyz": qs[:, 3:7]}
     metrics = tracking_metrics(executed, ref, saturation=np.array(sats))
-    return TrackResult(metrics, executed, ref, np.array(sats), np.array(contacts), np.array(flights, bool), fails, time.perf_counter() - t0)
+    ref_up = np.all(tr.future["sole"][: len(qs)] >= REF_CONTACT_HEIGHT, axis=1)
+    return TrackResult(metrics, executed, ref, np.array(sats), np.array(contacts), np.array(flights, bool), fails,
+                       time.perf_counter() - t0, np.array(airs, bool), ref_up)

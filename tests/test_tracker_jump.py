@@ -1,0 +1,154 @@
+"""EXAMPLE test (examples/tracker, ``flight="jump"``): the robot leaves the floor through a reference flight.
+
+A synthetic vertical jump: the reference stands, crouches (knees +0.9 rad), extends, flies
+16 frames with its pelvis on a ballistic arc (12 cm apex, legs tucked), lands and stands.
+With ``flight="jump"`` the robot must take off (both feet off the floor for several frames),
+land and stay up without QP failure or torque saturation; with ``flight="hold"`` (v4) it
+must never leave the floor. In the robot's flight the QP has no contact force, so its
+centroidal momentum may change by gravity only (checked with Pinocchio's centroidal map,
+an oracle independent of the QP's floating-base rows).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("pinocchio")
+pytest.importorskip("proxsuite")
+
+from examples.tracker import reference as R  # noqa: E402
+from examples.tracker import sim  # noqa: E402
+from examples.tracker.tracker import GRAVITY, Tracker  # noqa: E402
+from flowguard.errors import ConfigError  # noqa: E402
+
+FPS = 50
+APEX = 0.12  # m, pelvis rise of the reference's flight
+CROUCH = 0.9  # rad, knee bend of the crouch before the jump
+
+
+def _sole_lift(model, data, joints: np.ndarray) -> float:
+    """Height (m) of the lowest sole point with the root at the origin, upright."""
+    import pinocchio as pin
+
+    pin.framesForwardKinematics(model, data, np.concatenate([[0, 0, 0], [0, 0, 0, 1], joints]))
+    return min(float(np.min((data.oMf[model.getFrameId(f)].rotation @ sim.SOLE_POINTS.T)[2]
+                            + data.oMf[model.getFrameId(f)].translation[2])) for f in sim.FOOT_FRAMES)
+
+
+def _bend(base, idx, b):
+    """Knees bent by ``b`` rad, hips and ankles by -b/2: the trunk stays upright and the feet flat."""
+    q = base.copy()
+    for side in ("left", "right"):
+        q[idx[f"{side}_knee_joint"]] += b
+        q[idx[f"{side}_hip_pitch_joint"]] -= b / 2
+        q[idx[f"{side}_ankle_pitch_joint"]] -= b / 2
+    return q
+
+
+def jump_reference(apex: float = APEX, crouch: float = CROUCH, tuck: float = 0.3) -> tuple[list[np.ndarray], int]:
+    """(frames (T, 36) MuJoCo order, first airborne frame) of the synthetic jump."""
+    model = sim.build_pinocchio()
+    data = model.createData()
+    idx = {n: i for i, n in enumerate(sim.joint_names())}
+    base = R.nominal_joint_pos()
+    n_air = int(round(np.sqrt(8 * apex / GRAVITY) * FPS))
+    v0 = GRAVITY * n_air / FPS / 2
+    poses = [(_bend(base, idx, 0.0), None)] * 20
+    poses += [(_bend(base, idx, crouch * 0.5 * (1 - np.cos(np.pi * (t + 1) / 20))), None) for t in range(20)]
+    poses += [(_bend(base, idx, crouch * (1 - ((t + 1) / 10) ** 2)), None) for t in range(10)]  # fastest at takeoff
+    z_take = -_sole_lift(model, data, base)
+    for t in range(1, n_air + 1):
+        s = t / FPS
+        poses.append((_bend(base, idx, tuck * np.sin(np.pi * t / (n_air + 1))), z_take + v0 * s - 0.5 * GRAVITY * s * s))
+    poses += [(_bend(base, idx, 0.3 * np.sin(np.pi * (t + 1) / 12)), None) for t in range(12)]
+    poses += [(_bend(base, idx, 0.0), None)] * 40
+    frames = [np.concatenate([[0, 0, -_sole_lift(model, data, q) if z is None else z], [1, 0, 0, 0], q]) for q, z in poses]
+    return frames, 51
+
+
+def _run(flight: str, record=None):
+    frames, _ = jump_reference()
+    tr = Tracker(flight=flight)
+    tr.reset(frames[0])
+    tr.set_preview(frames)
+    if record is not None:
+        solve = tr.qp.solve
+
+        def spy(q, v, target):
+            out = solve(q, v, target)
+            if tr.jump is not None and tr.jump["phase"] == "air" and not record:
+                record.append((q.copy(), v.copy(), target, out))
+            return out
+
+        tr.qp.solve = spy
+    return tr, [tr.step(f) for f in frames]
+
+
+def _longest_run(flags) -> int:
+    best = run = 0
+    for f in flags:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
+
+
+def test_the_robot_jumps_lands_and_stays_up():
+    record = []
+    tr, states = _run("jump", record)
+    airborne = [s.airborne for s in states]
+    assert _longest_run(airborne) >= 2  # both feet off the floor (> 1 cm) for >= 2 frames (40 ms)
+    first = airborne.index(True)
+    assert 45 <= first <= 56  # around the reference takeoff (frame 51), not anywhere
+    assert not any(s.fallen for s in states)
+    assert all(s.contact.all() for s in states[-20:]) and states[-1].q[2] > 0.7  # landed, standing
+    assert sum(s.qp_failures for s in states) == 0 and max(s.saturation for s in states) == 0.0
+    assert not any(s.flight for s in states)  # nothing was held
+    # the QP's model in the robot's flight: no contact, no force, momentum changes by gravity only
+    import pinocchio as pin
+
+    q, v, target, (a, _, f, ok) = record[0]
+    assert ok and not target.contact.any()
+    assert np.abs(f).max() < 1e-8
+    m, d = tr.pin_model, tr.pin_model.createData()
+    pin.computeCentroidalMapTimeVariation(m, d, q, v)
+    dh = d.Ag @ a + d.dAg @ v
+    mass = sum(i.mass for i in m.inertias)
+    np.testing.assert_allclose(dh[:3], [0.0, 0.0, -mass * GRAVITY], atol=1e-5)
+    np.testing.assert_allclose(dh[3:], 0.0, atol=1e-5)
+
+
+def test_hold_never_leaves_the_floor():
+    _, states = _run("hold")
+    assert not any(s.airborne for s in states) and any(s.flight for s in states)
+    assert not any(s.fallen for s in states)
+
+
+def test_preview_takeoff_velocity_is_the_ballistic_one():
+    # A rigid ballistic reference (no tuck, no crouch): its CoM is the pelvis parabola, so the
+    # chord formula v0 = (c(td) - c(air)) / T + g T / 2 must give the parabola's velocity at
+    # the first airborne frame exactly.
+    model = sim.build_pinocchio()
+    data = model.createData()
+    base = R.nominal_joint_pos()
+    z0 = -_sole_lift(model, data, base)
+    vz, vx, n_air = 1.3, 0.4, 26  # m/s, m/s, frames of the arc (lands at t = 2 vz / g = 0.265 s)
+    frames = []
+    for t in range(60):
+        s = min(max(t - 10, 0), n_air) / FPS
+        z = max(z0, z0 + vz * s - 0.5 * GRAVITY * s * s)
+        frames.append(np.concatenate([[vx * s, 0.0, z], [1, 0, 0, 0], base]))
+    tr = Tracker(flight="jump")
+    tr.reset(frames[0])
+    tr.set_preview(frames)
+    assert len(tr.jumps) == 1
+    j = tr.jumps[0]
+    s_air = (j["air"] - 10) / FPS
+    np.testing.assert_allclose(j["v0"], [vx, 0.0, vz - GRAVITY * s_air], atol=1e-9)
+    assert j["air"] < j["td"] <= j["land"]
+
+
+def test_unknown_flight_mode_is_a_config_error():
+    with pytest.raises(ConfigError):
+        Tracker(flight="fly")
