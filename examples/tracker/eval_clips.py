@@ -1,6 +1,6 @@
 """Track every real clip in ../shared/motions and write one CSV row per clip.
 
-    python -m examples.tracker.eval_clips [--motions DIR] [--out clips.csv] [--procs 2] [--only SUBSET]
+    python -m examples.tracker.eval_clips [--motions DIR] [--out clips.csv] [--procs 2] [--only SUBSET] [--option NAME=VALUE]
 
 Prints a markdown summary (all clips, the quasi-static subset named in
 :data:`QUASI_STATIC`, the dynamic rest, and the held-out dynamic clips of
@@ -108,6 +108,11 @@ def main(argv=None) -> int:
             print(f"--option must look like NAME=0, NAME=1 or NAME=WORD; got {item!r}", file=sys.stderr)
             return 2
         options[name] = (value == "1") if value in ("0", "1") else value
+    from .tracker import FLIGHT_MODES
+
+    if options.get("flight", "hold") not in FLIGHT_MODES:
+        print(f"--option flight must be one of {', '.join(FLIGHT_MODES)}; got {options['flight']!r}", file=sys.stderr)
+        return 2
     if not args.motions.is_dir():
         print(f"motions folder {args.motions} not found; set FLOWGUARD_MOTIONS", file=sys.stderr)
         return 2

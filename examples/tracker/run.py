@@ -1,6 +1,6 @@
 """Track a motion clip (or the nominal standing pose) with the G1 in MuJoCo.
 
-    python -m examples.tracker.run --clip PATH [--seconds S] --json
+    python -m examples.tracker.run --clip PATH [--seconds S] [--flight hold|jump] --json
     python -m examples.tracker.run --seconds 60 --json      # stand on the nominal pose
 
 Prints one JSON object: success, fall_frame, frames, e_mpjpe_mm (root-relative),
@@ -27,13 +27,15 @@ def main(argv=None) -> int:
     ap.add_argument("--clip", help="npz clip in the shared/motions layout; omitted: nominal pose")
     ap.add_argument("--seconds", type=float, default=None, help="track only the first S seconds (nominal: default 10)")
     ap.add_argument("--qp-every", type=int, default=2, help="physics steps (2 ms) between QP solves")
+    ap.add_argument("--flight", choices=("hold", "jump"), default="hold",
+                    help="reference flight phases: hold the takeoff stance (v4, default) or jump (v5 option)")
     ap.add_argument("--json", action="store_true", help="print one JSON object (default: key=value lines)")
     args = ap.parse_args(argv)
     if args.clip:
         ref, seconds = load_clip(args.clip), args.seconds
     else:
         ref, seconds = nominal_reference(args.seconds or 10.0), None
-    result = track(ref, seconds=seconds, qp_every=args.qp_every)
+    result = track(ref, seconds=seconds, qp_every=args.qp_every, flight=args.flight)
     summary = {k: _clean(v) for k, v in result.summary().items()}
     if args.json:
         print(json.dumps(summary))

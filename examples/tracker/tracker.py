@@ -748,7 +748,8 @@ class Tracker:
                 # Take off once the legs stop accelerating the CoM (it rises at TAKEOFF_MIN_VZ
                 # or more and is past its peak speed), even before the reference's takeoff:
                 # an extended leg can push no further, holding the feet down would brake.
-                vz = float(pin.centerOfMass(m, d, q, v) is not None and d.vcom[0][2])
+                pin.centerOfMass(m, d, q, v)
+                vz = float(d.vcom[0][2])
                 self.jump["vz_max"] = max(self.jump.get("vz_max", 0.0), vz)
                 if vz >= TAKEOFF_MIN_VZ and vz < self.jump["vz_max"] - PEAK_DROP:
                     self.jump.update(phase="air", since=self.frame)
