@@ -144,6 +144,7 @@ class Windows:
     prompts: list
     onset: Optional[np.ndarray] = None
     weight: Optional[np.ndarray] = None
+    synthetic_onset: Optional[np.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -251,32 +252,113 @@ def _settle(f: np.ndarray, rng) -> None:
     f[:, 0, 33:56], f[:, 0, 4:7] = f[:, 1, 33:56], f[:, 1, 4:7]              # first-frame convention
 
 
+def read_paraphrases(path: Path) -> dict:
+    """action -> [phrasings] from a two-column ``action<TAB>prompt`` TSV (``paraphrases.tsv``)."""
+    out: dict = {}
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh, delimiter="\t"):
+            out.setdefault(row["action"], []).append(row["prompt"])
+    return out
+
+
+def onset_trajectory(clip: Clip, k: int, pose: StandPose, lead: int, blend: int):
+    """Frames "the data's standing pose -> smooth blend -> ``clip[k:]``": ``lead`` still frames
+    of ``pose`` placed at the clip's pelvis xy and heading of frame ``k``, then ``blend`` frames
+    whose joints, pelvis height and orientation move from that pose onto the clip's frames ``k, k+1,
+    ...`` (smoothstep weight) while the pelvis xy velocity ramps up to the clip's, then the clip
+    itself (its xy path shifted by what the ramp lagged). Returns (joint_pos (T, 29), root_pos (T, 3),
+    root_quat (T, 4) wxyz) with T = lead + len(clip) - k."""
+    from .features import euler_zyx_to_quat, quat_to_euler_zyx
+
+    jp, rp, rq = clip.joint_pos[k:], clip.root_pos[k:], clip.root_quat[k:]
+    yaw = quat_to_euler_zyx(rq[:1])[0, 2]
+    q_st = euler_zyx_to_quat(np.array([pose.roll, pose.pitch, yaw]))
+    p_st = np.array([rp[0, 0], rp[0, 1], pose.height])
+    s = np.clip((np.arange(len(jp)) + 1) / (blend + 1), 0.0, 1.0)
+    a = (s * s * (3 - 2 * s))[:, None]                        # smoothstep: starts and ends at rest
+    jb = (1 - a) * pose.joint_pos + a * jp
+    pb = (1 - a) * p_st + a * rp
+    # the pelvis xy speeds up with the blend instead of catching up with the clip's path (that
+    # would overshoot the clip's own speed); after the blend the path is the clip's, shifted
+    step = np.diff(rp[:, :2], axis=0) * a[1:]
+    pb[:, :2] = rp[0, :2] + np.r_[np.zeros((1, 2)), np.cumsum(step, 0)]
+    qb = _slerp(np.broadcast_to(q_st, rq.shape), rq, a)
+    return (np.concatenate([np.repeat(pose.joint_pos[None], lead, 0), jb]),
+            np.concatenate([np.repeat(p_st[None], lead, 0), pb]),
+            np.concatenate([np.repeat(q_st[None], lead, 0), qb]))
+
+
+def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude=()) -> tuple:
+    """Synthetic onsets: for ``per_clip`` random frames k of each moving clip, the windows of
+    :func:`onset_trajectory` (lead 3, blend 10-25 frames = 0.2-0.5 s) whose history lies in the
+    standing lead or the blend. They teach what the data barely shows (276 real windows): *start*
+    the prompted action from a standing history, the text alone deciding. Returns (feat (N, 10, 56),
+    clip index (N,)); clips named in ``exclude`` (validation) are skipped."""
+    from .features import INCREMENTAL, encode, foot_contacts
+
+    L = T_HIST + T_FUT
+    feats, cids = [], []
+    lead = 3
+    for ci, c in enumerate(clips):
+        if c.name in exclude or len(c.joint_pos) < 60:
+            continue
+        moving = np.flatnonzero(~_edge_runs(quiet_frames(c))[: len(c.joint_pos) - 40])
+        if len(moving) == 0:
+            continue
+        # the first moving frame (the natural start) plus random frames inside the action
+        ks = np.r_[moving[0], rng.choice(moving, size=per_clip - 1)]
+        for k in ks:
+            blend = int(rng.integers(10, 26))
+            span = lead + blend + L                      # enough to cut every window of the onset
+            jp, rp, rq = onset_trajectory(Clip(c.name, c.joint_pos[k:k + span], c.root_pos[k:k + span],
+                                               c.root_quat[k:k + span], c.prompts, c.action), 0, pose, lead, blend)
+            con = foot_contacts(kin, jp, rp, rq, FPS)
+            f = encode(jp, rp, rq, con)
+            for s in range(0, lead + blend - 1):
+                w = f[s:s + L].copy()
+                w[0, INCREMENTAL] = w[1, INCREMENTAL]
+                feats.append(w)
+                cids.append(ci)
+    return np.stack(feats).astype(np.float32), np.array(cids)
+
+
 def sampling_weights(actions: np.ndarray, onset: np.ndarray, stand_share: float = 0.2,
-                     onset_boost: float = 8.0) -> np.ndarray:
+                     onset_boost: float = 8.0, synthetic_onset: Optional[np.ndarray] = None,
+                     onset_share: float = 0.0) -> np.ndarray:
     """Per-window sampling weights: every action gets the same total weight (1 / its window
     count, as DART's 1 / duration), "stand" gets ``stand_share`` of the total, and windows at
-    an action's onset count ``onset_boost`` times (the moment the text must decide)."""
+    an action's onset count ``onset_boost`` times (the moment the text must decide). With
+    ``synthetic_onset`` (N,) bool, those windows get ``onset_share`` of each action's weight."""
     w = np.zeros(len(actions))
+    syn = np.zeros(len(actions), bool) if synthetic_onset is None else synthetic_onset
     names = [a for a in np.unique(actions) if a != "stand"]
     for a in names:
-        m = actions == a
-        w[m] = (1 - stand_share) / len(names) / m.sum()
+        m = (actions == a) & ~syn
+        share = (1 - stand_share) / len(names)
+        ms = (actions == a) & syn
+        if ms.any():
+            w[ms] = share * onset_share / ms.sum()
+            share *= 1 - onset_share
+        w[m] = share / m.sum() * np.where(onset[m], onset_boost, 1.0) / np.mean(np.where(onset[m], onset_boost, 1.0))
     m = actions == "stand"
     if m.any():
         w[m] = stand_share / m.sum()
-    w = w * np.where(onset, onset_boost, 1.0)
     return w / w.sum()
 
 
-def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, seed: int = 0) -> Windows:
+def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, seed: int = 0,
+                 onset_per_clip: int = 0, onset_share: float = 0.0, extra_prompts: Optional[dict] = None) -> Windows:
     """Sliding (2 + 8)-frame windows of every clip, labelled per window: quiet windows at clip
     ends get stand prompts, the others the clip's prompts; ``onset`` marks windows with a quiet
     history and a moving future. ``synthetic_stand`` static stand windows are appended
-    (:func:`_blend_stand_windows`, clip id -1)."""
+    (:func:`_blend_stand_windows`, clip id -1), and ``onset_per_clip`` synthetic onsets per clip
+    (:func:`onset_windows`, with the clip's id and prompts, ``onset_share`` of each action's
+    draws). ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action."""
     from .features import INCREMENTAL, encode, foot_contacts
 
-    prompts = list(STAND_PROMPTS)
+    prompts = list(STAND_PROMPTS) + [p for p in (extra_prompts or {}).get("stand", ()) if p not in STAND_PROMPTS]
     index = {p: i for i, p in enumerate(prompts)}
+    stand_ids = list(range(len(prompts)))
     feats, pids, cids, stands, onsets, actions = [], [], [], [], [], []
     L = T_HIST + T_FUT
     for ci, c in enumerate(clips):
@@ -284,7 +366,7 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
         f = encode(c.joint_pos, c.root_pos, c.root_quat, con)
         quiet = _edge_runs(quiet_frames(c))
         ids = []
-        for p in c.prompts:
+        for p in list(c.prompts) + [p for p in (extra_prompts or {}).get(c.action, ()) if p not in c.prompts]:
             if p not in index:
                 index[p] = len(prompts)
                 prompts.append(p)
@@ -294,24 +376,45 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
             w[0, INCREMENTAL] = w[1, INCREMENTAL]  # what inference sees for the first history frame
             st = bool(quiet[s:s + L].all())
             feats.append(w)
-            pids.append([0, 1, 2] if st else ids)
+            pids.append(stand_ids if st else ids)
             cids.append(ci)
             stands.append(st)
             onsets.append(bool(quiet[s:s + T_HIST].all()) and not st)
             actions.append("stand" if st else c.action)
     feat = np.stack(feats)
+    syn_onset = [False] * len(feats)
+    if onset_per_clip > 0:
+        # every clip's prompt ids, in the order assigned above
+        per_clip = {}
+        for ci, st, p in zip(cids, stands, pids):
+            if not st:
+                per_clip.setdefault(ci, p)
+        of, oc = onset_windows(clips, stand_pose(clips), kin, onset_per_clip, np.random.default_rng(seed + 7),
+                               exclude=VAL_CLIPS)
+        keep = np.array([c in per_clip for c in oc], bool)
+        of, oc = of[keep], oc[keep]
+        feat = np.concatenate([feat, of])
+        pids += [per_clip[c] for c in oc]
+        cids += list(oc)
+        stands += [False] * len(of)
+        onsets += [True] * len(of)
+        actions += [clips[c].action for c in oc]
+        syn_onset += [True] * len(of)
     if synthetic_stand > 0:
         extra = _blend_stand_windows(clips, stand_pose(clips), kin, synthetic_stand, np.random.default_rng(seed))
         feat = np.concatenate([feat, extra])
-        pids += [[0, 1, 2]] * len(extra)
+        pids += [stand_ids] * len(extra)
         cids += [-1] * len(extra)
         stands += [True] * len(extra)
         onsets += [False] * len(extra)
         actions += ["stand"] * len(extra)
+        syn_onset += [False] * len(extra)
     K = max(len(p) for p in pids)
     pid = np.full((len(pids), K), -1, np.int64)
     for i, p in enumerate(pids):
         pid[i, :len(p)] = p
     onset = np.array(onsets)
+    syn = np.array(syn_onset)
     return Windows(feat, pid, np.array(cids), np.array(stands), prompts, onset,
-                   sampling_weights(np.array(actions), onset))
+                   sampling_weights(np.array(actions), onset, synthetic_onset=syn, onset_share=onset_share),
+                   synthetic_onset=syn)

@@ -48,9 +48,18 @@ class VelocityField(nn.Module):
     """
 
     def __init__(self, latent_dim: int = 64, n_tokens: int = 4, d_model: int = 128,
-                 layers: int = 3, heads: int = 4, text_dim: int = 384, adaln: bool = False):
+                 layers: int = 3, heads: int = 4, text_dim: int = 384, adaln: bool = False,
+                 text_bank: int = 0, text_tau: float = 0.05):
         super().__init__()
         self.latent_dim, self.n_tokens, self.adaln = latent_dim, n_tokens, adaln
+        self.text_tau = text_tau
+        if text_bank:
+            # the training prompts' embeddings (filled by train.py): a prompt is read as a
+            # softmax(cosine / tau)-weighted mix of them, so an unseen phrasing lands on the
+            # training prompts it is closest to rather than somewhere the field never saw
+            self.register_buffer("text_bank", torch.zeros(text_bank, text_dim))
+        else:
+            self.text_bank = None
         self.tok = latent_dim // n_tokens
         self.z_in = nn.Linear(self.tok, d_model)
         self.text_in = nn.Linear(text_dim, d_model)
@@ -77,11 +86,19 @@ class VelocityField(nn.Module):
         a = 100.0 * u[:, None] * freqs[None]
         return self.time_mlp(torch.cat([a.sin(), a.cos()], -1))
 
+    def retrieve(self, text: torch.Tensor) -> torch.Tensor:
+        """(B, 384) prompt embeddings -> their soft nearest mix of ``text_bank`` rows, (B, 384)."""
+        bank = self.text_bank / self.text_bank.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        sim = (text / text.norm(dim=-1, keepdim=True).clamp_min(1e-6)) @ bank.T
+        return torch.softmax(sim / self.text_tau, -1) @ self.text_bank
+
     def forward(self, z, u, hist, text, text_mask=None, hist_mask=None):
         """z (B, D), u (B,), hist (B, 2, 56), text (B, 384); text_mask (B,) bool, False = null
         text; hist_mask (B,) bool, False = null history (adaln only)."""
         B = z.shape[0]
         zt = self.z_in(z.view(B, self.n_tokens, self.tok))
+        if self.text_bank is not None:
+            text = self.retrieve(text)
         if self.adaln:
             text = text - self.text_mean
             text = text / text.norm(dim=-1, keepdim=True).clamp_min(1e-6)

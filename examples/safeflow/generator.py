@@ -29,13 +29,17 @@ VARIANTS = {
 class SafeFlowModel(nn.Module):
     """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
 
-    def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False):
+    def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False,
+                 text_bank=0, text_tau=0.05):
         super().__init__()
         self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
                            heads=heads, n_tokens=n_tokens, adaln=adaln)
+        if text_bank:  # only in the config when used, so older checkpoints load unchanged
+            self.config.update(text_bank=text_bank, text_tau=text_tau)
         self.vae = MotionVAE(latent_dim, hidden)
-        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, adaln=adaln)
-        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, adaln=adaln)
+        kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau)
+        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
+        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
         for name, shape in (("feat_mean", 56), ("feat_std", 56), ("z_mean", latent_dim), ("z_std", latent_dim)):
             self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
         # the data's standing pose (data.StandPose: 29 joints, height, roll, pitch); all zero in

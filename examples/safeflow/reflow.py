@@ -28,13 +28,28 @@ def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance:
     return z0, z1
 
 
-def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5) -> torch.Tensor:
-    """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates."""
+def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
+                feat_weight=None) -> torch.Tensor:
+    """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates.
+
+    With ``decoder`` (a SafeFlowModel), the one-step sample z0 + v(z0, 0) is also decoded and its
+    8 frames are compared to the teacher's decoded frames (normalised features, weighted by
+    ``feat_weight`` (56,)): a latent error the decoder amplifies into root motion, which
+    integrates into drift, costs what it costs on the robot, not only in latent units.
+    """
     B = z0.shape[0]
     u = torch.rand(B)
     u = torch.where(torch.rand(B) < u0_frac, torch.zeros_like(u), u)
     zu = u[:, None] * z1 + (1 - u[:, None]) * z0
-    return ((net(zu, u, hist, text) - (z1 - z0)) ** 2).mean()
+    v = net(zu, u, hist, text)
+    loss = ((v - (z1 - z0)) ** 2).mean()
+    if decoder is not None and dec_weight > 0:
+        z_hat = zu + (1 - u[:, None]) * v  # the straight path's end point from (zu, u)
+        with torch.no_grad():
+            target = decoder.decode_latent(hist, z1)
+        err = (decoder.decode_latent(hist, z_hat) - target) ** 2
+        loss = loss + dec_weight * (err * (1 if feat_weight is None else feat_weight)).mean()
+    return loss
 
 
 def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, frames: int = 400,

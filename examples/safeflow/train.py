@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data import STAND_PROMPTS, VAL_CLIPS, default_motions_dir, load_clips, make_windows, stand_pose
+from .data import (STAND_PROMPTS, VAL_CLIPS, default_motions_dir, load_clips, make_windows, read_paraphrases,
+                   stand_pose)
 from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
@@ -24,6 +25,7 @@ from .guidance import GuidanceConfig, PhysicsCost
 from .reflow import reflow_loss, rollout_conditions, screen_pairs, teacher_pairs
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
+PARAPHRASES = Path(__file__).resolve().parent / "paraphrases.tsv"
 
 
 def _embed(prompts: list) -> np.ndarray:
@@ -82,6 +84,15 @@ def main(argv=None) -> int:
     ap.add_argument("--student-frames", type=int, default=500, help="frames per student rollout")
     ap.add_argument("--u0-frac", type=float, default=0.9,
                     help="share of reflow times at u = 0, the only time the NFE-1 student evaluates")
+    ap.add_argument("--onset-per-clip", type=int, default=40,
+                    help="synthetic onsets (standing pose -> blend -> the clip from a random frame) per clip")
+    ap.add_argument("--onset-share", type=float, default=0.4, help="share of each action's draws from synthetic onsets")
+    ap.add_argument("--paraphrases", type=Path, default=PARAPHRASES,
+                    help="extra phrasings per data action (TSV action, prompt); 'none' for the labels only")
+    ap.add_argument("--text-tau", type=float, default=0.05,
+                    help="temperature of the soft nearest-prompt reading of the text (0: the raw embedding)")
+    ap.add_argument("--dec-weight", type=float, default=1.0,
+                    help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
@@ -89,6 +100,8 @@ def main(argv=None) -> int:
     if args.legacy:
         args.synthetic_stand, args.hist_noise, args.hist_drop, args.root_weight = 0, 0.0, 0.0, 1.0
         args.student_rollouts, args.layers = 0, 3
+        args.onset_per_clip, args.onset_share, args.text_tau, args.dec_weight = 0, 0.0, 0.0, 0.0
+        args.paraphrases = Path("none")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -97,18 +110,22 @@ def main(argv=None) -> int:
 
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
-    win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed)
+    extra = read_paraphrases(args.paraphrases) if str(args.paraphrases) != "none" else None
+    win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed,
+                       onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra)
     val_ids = [i for i, c in enumerate(clips) if c.name in VAL_CLIPS]
     tr = ~np.isin(win.clip_ids, val_ids)
     log(f"{len(clips)} clips, {tr.sum()} train / {(~tr).sum()} val windows, {win.stand.sum()} stand "
-        f"({args.synthetic_stand} synthetic), {win.onset.sum()} onset, {len(win.prompts)} prompts")
+        f"({args.synthetic_stand} synthetic), {win.onset.sum()} onset ({win.synthetic_onset.sum()} synthetic), "
+        f"{len(win.prompts)} prompts")
     emb = torch.from_numpy(_embed(win.prompts))
     # per-window sampling weights (uniform over actions, onsets boosted) restricted to training
     w_tr = torch.from_numpy(win.weight[tr] if not args.legacy else np.ones(tr.sum()))
     draw = lambda n: torch.multinomial(w_tr, n, replacement=True)  # noqa: E731
 
     curves = {}
-    model = SafeFlowModel(layers=args.layers, adaln=not args.legacy)
+    model = SafeFlowModel(layers=args.layers, adaln=not args.legacy,
+                          text_bank=len(win.prompts) if args.text_tau > 0 else 0, text_tau=args.text_tau or 0.05)
     feat = torch.from_numpy(win.feat)
     ftr = feat[torch.from_numpy(tr)]
     if args.resume:
@@ -130,6 +147,8 @@ def main(argv=None) -> int:
             model.stand_pose.copy_(torch.tensor(np.r_[sp.joint_pos, sp.height, sp.roll, sp.pitch], dtype=torch.float32))
             for net in (model.flow, model.reflow):
                 net.text_mean.copy_(emb.mean(0))
+                if net.text_bank is not None:
+                    net.text_bank.copy_(emb)
     mean, std = model.feat_mean, model.feat_std
     fn = (feat - mean) / std
     fn_tr, fn_va = fn[torch.from_numpy(tr)], fn[torch.from_numpy(~tr)]
@@ -271,12 +290,15 @@ def main(argv=None) -> int:
         p.requires_grad_(True)
     model.train()
     model.reflow.load_state_dict(model.flow.state_dict())
+    for p in model.vae.parameters():  # the decoded-future loss reads the VAE, it does not train it
+        p.requires_grad_(False)
     pairs = {"z0": z0, "z1": z1, **cond}
 
     def reflow_batch():
         i = torch.randint(len(pairs["z0"]), (args.batch,))
         return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
-                           u0_frac=args.u0_frac)
+                           u0_frac=args.u0_frac, decoder=model if args.dec_weight > 0 else None,
+                           dec_weight=args.dec_weight, feat_weight=fw)
 
     if args.student_rollouts > 0:
         # DAgger-style against exposure bias: after half the distillation, the guided teacher
@@ -290,7 +312,7 @@ def main(argv=None) -> int:
         train_emb = emb[torch.from_numpy(ids)].numpy()
         # the stand prompts get a fixed share: "stand" is the fallback, and the student's small
         # per-step bias integrates into root drift exactly on those long still rollouts
-        stand = np.isin(ids, [win.prompts.index(p) for p in STAND_PROMPTS])
+        stand = np.isin(ids, np.unique(win.prompt_ids[win.stand]))
         pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) / (~stand).sum())
         rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames, seed=args.seed,
                                 weights=pw / pw.sum())
@@ -301,7 +323,7 @@ def main(argv=None) -> int:
             rz0, rz1, rc = rz0[keep], rz1[keep], {k: v[keep] for k, v in rc.items()}
         pairs = {k: torch.cat([pairs[k], v]) for k, v in {"z0": rz0, "z1": rz1, **rc}.items() if k in pairs}
         log(f"{len(rz0)} teacher pairs from the student's own rollouts")
-        for p in model.parameters():
+        for p in model.reflow.parameters():
             p.requires_grad_(True)
         model.train()
         flow_train(model.reflow, args.reflow_steps - half, 1e-4, reflow_batch, "reflow2")
@@ -318,7 +340,8 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "u0_frac", "vae_steps",
+                                                          "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "text_tau", "dec_weight",
                                                           "flow_steps", "reflow_pairs", "reflow_steps")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
