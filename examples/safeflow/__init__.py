@@ -50,6 +50,8 @@ def load_pretrained(variant: str = "reflow", device: str = "cpu", num_threads: O
         g = replace(GuidanceConfig(), clamp=float(ck["guidance_clamp"]))
         g = replace(g, lam_col=float(ck["lam_col"])) if "lam_col" in ck else g
         kwargs["guidance"] = replace(g, col_buffer=float(ck["col_buffer"])) if "col_buffer" in ck else g
+    if "cfg" in ck and "cfg" not in kwargs:  # older checkpoints: the VARIANTS default (5 -> 3)
+        kwargs["cfg"] = tuple(ck["cfg"])
     gen = SafeFlowGenerator(model, variant, num_threads=num_threads, **kwargs)
     gen.prompts = tuple(ck.get("prompts", ()))
     return gen

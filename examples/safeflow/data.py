@@ -314,7 +314,7 @@ def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude
                                                c.root_quat[k:k + span], c.prompts, c.action), 0, pose, lead, blend)
             con = foot_contacts(kin, jp, rp, rq, FPS)
             f = encode(jp, rp, rq, con)
-            for s in range(0, lead + blend - 1):
+            for s in range(0, min(lead + blend - 1, len(f) - L + 1)):  # a clip may end inside a long blend
                 w = f[s:s + L].copy()
                 w[0, INCREMENTAL] = w[1, INCREMENTAL]
                 feats.append(w)

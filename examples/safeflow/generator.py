@@ -105,7 +105,8 @@ class SafeFlowGenerator:
     encoder_name = "all-MiniLM-L6-v2"
 
     def __init__(self, model: SafeFlowModel, variant: str = "reflow", num_threads: Optional[int] = 1,
-                 guidance: GuidanceConfig = GuidanceConfig(), nfe: Optional[int] = None):
+                 guidance: GuidanceConfig = GuidanceConfig(), nfe: Optional[int] = None,
+                 cfg: Optional[tuple] = None):
         if variant not in VARIANTS:
             raise InputValidationError(f"variant must be one of {sorted(VARIANTS)}; got {variant!r}")
         if num_threads is not None:
@@ -115,7 +116,9 @@ class SafeFlowGenerator:
         net, n, c0, c1, guided = VARIANTS[variant]
         self.net = getattr(model, net)
         self.nfe = int(nfe or n)
-        self.cfg = (c0, c1)
+        # the CFG the teacher was trained and distilled with (the checkpoint's; the NFE-1 student
+        # has it built in and runs at 1)
+        self.cfg = (c0, c1) if cfg is None or net == "reflow" else (float(cfg[0]), float(cfg[1]))
         self.kin = G1Kinematics()
         self.joint_names = tuple(self.kin.joint_names)
         self.cost = PhysicsCost(self.kin, guidance)

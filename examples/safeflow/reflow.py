@@ -53,14 +53,14 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
 
 
 def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, frames: int = 400,
-                       seed: int = 0, weights: np.ndarray | None = None) -> dict:
+                       seed: int = 0, weights: np.ndarray | None = None, cfg: tuple = (5.0, 3.0)) -> dict:
     """Teacher conditions from closed-loop rollouts of ``model``'s current reflow student.
 
     Dataset windows almost never self-collide, so pairs drawn only from them teach the student
     nothing about leaving the slowly drifting, hand-in-pelvis poses its own rollouts reach; these
     histories (the student's visited states, DAgger-style) are where the guided teacher's
     collision barrier acts. ``embeddings`` (P, 384) are training prompts; returns ``n`` rows in
-    the layout of :func:`teacher_pairs`'s ``cond`` with the teacher's CFG 5 -> 3. ``weights``
+    the layout of :func:`teacher_pairs`'s ``cond`` with the teacher's CFG ``cfg`` (start, end). ``weights``
     (P,) are the prompts' sampling probabilities (default uniform).
     """
     from flowguard.protocols import Segment
@@ -79,7 +79,7 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
             rows.append(gen.make_cond(h, e))
     rows = rows[:n]
     cond = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
-    cond["cfg"] = torch.tensor([[5.0, 3.0]]).expand(n, 2).clone()
+    cond["cfg"] = torch.tensor([list(cfg)], dtype=torch.float32).expand(n, 2).clone()
     return cond
 
 

@@ -91,6 +91,8 @@ def main(argv=None) -> int:
                     help="extra phrasings per data action (TSV action, prompt); 'none' for the labels only")
     ap.add_argument("--text-tau", type=float, default=0.05,
                     help="temperature of the soft nearest-prompt reading of the text (0: the raw embedding)")
+    ap.add_argument("--cfg", type=float, nargs=2, default=(5.0, 3.0), metavar=("START", "END"),
+                    help="CFG scale of the teacher (and the flow/guided variants, stored in the checkpoint), u = 0 -> 1")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
@@ -266,7 +268,7 @@ def main(argv=None) -> int:
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
     cond = {
         "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
-        "cfg": torch.tensor([[5.0, 3.0]]).expand(len(idx), 2),
+        "cfg": torch.tensor([list(args.cfg)]).expand(len(idx), 2),
         "hist_q": hq, "hist_root": hr, "hist_rpy": hrpy,
     }
     for p in model.parameters():
@@ -274,7 +276,7 @@ def main(argv=None) -> int:
     if args.rollout_pairs > 0:
         if not args.resume:
             raise SystemExit("--rollout-pairs needs --resume (a trained reflow student to roll out)")
-        rc = rollout_conditions(model, emb.numpy(), args.rollout_pairs, seed=args.seed)
+        rc = rollout_conditions(model, emb.numpy(), args.rollout_pairs, seed=args.seed, cfg=tuple(args.cfg))
         rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
         cond = {k: torch.cat([cond[k], rc[k]]) for k in cond}
         log(f"{args.rollout_pairs} teacher conditions from reflow-student rollouts")
@@ -315,6 +317,7 @@ def main(argv=None) -> int:
         stand = np.isin(ids, np.unique(win.prompt_ids[win.stand]))
         pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) / (~stand).sum())
         rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames, seed=args.seed,
+                                cfg=tuple(args.cfg),
                                 weights=pw / pw.sum())
         rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
         rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1, log=log)
@@ -336,7 +339,7 @@ def main(argv=None) -> int:
     torch.save({"state_dict": sd, "config": model.config, "prompts": win.prompts,
                 "val_clips": list(VAL_CLIPS), "stand_prompts": list(STAND_PROMPTS),
                 "train_seconds": time.time() - t_start,
-                "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col, "col_buffer": args.col_buffer,
+                "cfg": list(args.cfg), "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col, "col_buffer": args.col_buffer,
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
