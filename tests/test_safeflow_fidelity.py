@@ -130,11 +130,10 @@ def test_classifier_ranks_an_unseen_real_squat_clip_as_squat(clips):
 
 
 # ---- the shipped checkpoint ------------------------------------------------------------------
-# Measured limits of the shipped checkpoint (examples/safeflow/README.md): the NFE-10 teacher stands
-# within 0.1 m for 10 s; the NFE-1 student keeps a small per-step bias (~0.35 mm/frame) and drifts
-# 0.11-0.21 m: the 0.1 m target is NOT met by reflow yet, so its bound here is 0.25 m (the first
-# checkpoint drifted 1.0-1.2 m) and the test fails on a regression, not on the open target.
-STAND_DRIFT_M = {"flow": 0.1, "reflow": 0.25}
+# The target for the fallback command: "stand" drifts < 0.1 m in 10 s, for the NFE-10 teacher
+# and the deployed NFE-1 student alike (examples/safeflow/README.md: the shipped checkpoint's student
+# drifts 0.03-0.08 m; the previous one drifted 0.16-0.21 m, the first 1.0-1.2 m).
+STAND_DRIFT_M = {"flow": 0.1, "reflow": 0.1}
 
 
 @pytest.mark.skipif(not CHECKPOINT.exists(), reason=f"no shipped checkpoint at {CHECKPOINT}")
