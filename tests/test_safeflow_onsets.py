@@ -1,7 +1,6 @@
 """Training-data pieces added for issue 11: synthetic onsets (stand -> action), their sampling
 share, the paraphrase list, and the soft nearest-prompt reading of the text."""
 
-import csv
 
 import numpy as np
 import pytest
