@@ -29,13 +29,17 @@ VARIANTS = {
 class SafeFlowModel(nn.Module):
     """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
 
-    def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False):
+    def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False,
+                 text_bank=0, text_tau=0.05):
         super().__init__()
         self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
                            heads=heads, n_tokens=n_tokens, adaln=adaln)
+        if text_bank:  # only in the config when used, so older checkpoints load unchanged
+            self.config.update(text_bank=text_bank, text_tau=text_tau)
         self.vae = MotionVAE(latent_dim, hidden)
-        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, adaln=adaln)
-        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, adaln=adaln)
+        kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau)
+        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
+        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
         for name, shape in (("feat_mean", 56), ("feat_std", 56), ("z_mean", latent_dim), ("z_std", latent_dim)):
             self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
         # the data's standing pose (data.StandPose: 29 joints, height, roll, pitch); all zero in
@@ -104,7 +108,8 @@ class SafeFlowGenerator:
     encoder_name = "all-MiniLM-L6-v2"
 
     def __init__(self, model: SafeFlowModel, variant: str = "reflow", num_threads: Optional[int] = 1,
-                 guidance: GuidanceConfig = GuidanceConfig(), nfe: Optional[int] = None):
+                 guidance: GuidanceConfig = GuidanceConfig(), nfe: Optional[int] = None,
+                 cfg: Optional[tuple] = None):
         if variant not in VARIANTS:
             raise InputValidationError(f"variant must be one of {sorted(VARIANTS)}; got {variant!r}")
         if num_threads is not None:
@@ -114,7 +119,9 @@ class SafeFlowGenerator:
         net, n, c0, c1, guided = VARIANTS[variant]
         self.net = getattr(model, net)
         self.nfe = int(nfe or n)
-        self.cfg = (c0, c1)
+        # the CFG the teacher was trained and distilled with (the checkpoint's; the NFE-1 student
+        # has it built in and runs at 1)
+        self.cfg = (c0, c1) if cfg is None or net == "reflow" else (float(cfg[0]), float(cfg[1]))
         self.kin = G1Kinematics()
         self.joint_names = tuple(self.kin.joint_names)
         self.cost = PhysicsCost(self.kin, guidance)
