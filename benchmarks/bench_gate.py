@@ -71,6 +71,9 @@ def main() -> None:
                         help=f"comma-separated, from {', '.join(SETUPS)}")
     parser.add_argument("--parts", type=int, default=1,
                         help="probe chunks of the concurrent monitor (1 suits a generator that probes before its forward)")
+    parser.add_argument("--switch-interval", type=float, default=None,
+                        help="sys.setswitchinterval for the run, s (Python's default 0.005; the threads of the "
+                             "concurrent set-up hand the GIL back and forth at every torch op)")
     parser.add_argument("--method", default=None,
                         help="force Stage 2's method (e.g. forward-diff: half the evaluations, less accurate); "
                              "default: the configured one (auto)")
@@ -79,6 +82,8 @@ def main() -> None:
     if args.estimate:
         estimate(args)
         return
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval)
     names = [s.strip() for s in args.setups.split(",") if s.strip()]
     unknown = [s for s in names if s not in SETUPS]
     if unknown:
@@ -137,7 +142,8 @@ def main() -> None:
         return f"| {text} | {med:.3f} | {p99:.3f} | {ratio} |"
 
     print(f"Gate overhead, {label}, {args.steps} steps per set-up, set-ups interleaved step by step; "
-          f"Stage 2 method {args.method or 'as configured'}, {args.parts} chunk(s) when concurrent\n")
+          f"Stage 2 method {args.method or 'as configured'}, {args.parts} chunk(s) when concurrent, "
+          f"GIL switch interval {sys.getswitchinterval() * 1e3:.2f} ms\n")
     for name, run in runs.items():
         bare, gated = run["bare"], run["gated"]
         print(f"**{LABELS[name]}**\n")
@@ -196,8 +202,8 @@ def estimate(args) -> None:
     m = {k: float(np.median(v)) for k, v in rows.items()}
     bare = m["pre"] + m["post"]
     serial = bare + m["probe16"] + m["stage3"]
-    print(f"CPU-time parts of a step (median of {args.steps}, ms, one thread; the hook is called "
-          f"{'before' if m['pre'] < m['post'] else 'after'} the generator's forward): "
+    print(f"CPU-time parts of a step (median of {args.steps}, ms, one thread; pre = the generator up to its "
+          f"Stage 2 hook, post = after it): "
           + ", ".join(f"{k} {v:.3f}" for k, v in m.items()))
     print("| model (two dedicated cores) | ms | ratio to bare |\n|---|---|---|")
     print(f"| bare step (pre + post) | {bare:.3f} | |")

@@ -49,3 +49,10 @@ GENERATOR_SEED = 0
 # Segments
 FPS_RTOL = 1e-9
 """Relative tolerance under which two frame rates are the same stream rate (one value everywhere)."""
+
+# Closed loop (flowguard.sim)
+SIM_GIL_SWITCH_INTERVAL_S = 0.0005
+"""``sys.setswitchinterval`` while the 50 Hz loop runs (Python's default is 0.005 s). The
+controller and the Gate's producer thread share one interpreter: each time the controller
+comes back from MuJoCo or the QP it must re-take the GIL, and with the default a busy
+producer may keep it up to 5 ms every time, several times per 20 ms tick."""

@@ -237,3 +237,23 @@ def test_demo_sim_cli_end_to_end(tmp_path, capsys):
     assert any(r["prompt"] == "double backflip" and r["stage"] == "semantic" for r in records)
     assert all(r["accepted"] or r["stage"] for r in records)
     assert time.perf_counter() - t0 < 60
+
+
+def test_the_loop_shortens_the_gil_switch_interval_while_it_runs_and_restores_it(spec, parts):
+    import sys
+
+    from flowguard import defaults
+
+    class RecordingTracker(KinematicTracker):
+        seen: list = []
+
+        def step(self, frame):
+            self.seen.append(sys.getswitchinterval())
+            return super().step(frame)
+
+    before = sys.getswitchinterval()
+    tracker = RecordingTracker()
+    result = simulate(guarded_toy(spec, parts), tracker, SCRIPT, 0.2, capacity=2)
+    assert result.times.size == 10 and tracker.seen
+    assert all(s == pytest.approx(defaults.SIM_GIL_SWITCH_INTERVAL_S) for s in tracker.seen)
+    assert sys.getswitchinterval() == before

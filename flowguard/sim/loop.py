@@ -18,12 +18,15 @@ Nothing the Gate did not approve reaches the tracker except the hold, which only
 from __future__ import annotations
 
 import queue
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import List, Optional
 
 import numpy as np
 
+from .. import defaults
+from ..errors import ConfigError
 from ..protocols import Segment
 from .errors import TrackerError
 from .producer import GateProducer, PlannedSegment
@@ -102,10 +105,16 @@ class ControlLoop:
         wait_s: in virtual time, longest wall wait for the generator thread before a tick
             counts as a miss (a hung generator cannot stall the loop forever).
         stop_on_fall: end the session at the first fall.
+        gil_switch_interval_s: Python's thread switch interval while the loop runs, s (restored
+            afterwards; None leaves it alone): see ``defaults.SIM_GIL_SWITCH_INTERVAL_S``.
     """
 
     def __init__(self, producer: GateProducer, tracker, hold, *, seconds: float, wait_s: float = 10.0,
-                 stop_on_fall: bool = True):
+                 stop_on_fall: bool = True,
+                 gil_switch_interval_s: Optional[float] = defaults.SIM_GIL_SWITCH_INTERVAL_S):
+        if gil_switch_interval_s is not None and not 0 < gil_switch_interval_s <= 1:
+            raise ConfigError(f"gil_switch_interval_s must be in (0, 1] s or None; got {gil_switch_interval_s!r}")
+        self.gil_switch_interval_s = gil_switch_interval_s
         self.producer = producer
         self.tracker = tracker
         self.hold = hold
@@ -132,6 +141,9 @@ class ControlLoop:
         epoch = 0
         fell, fall_tick = False, None
         wall0 = time.perf_counter()
+        switch_before = sys.getswitchinterval()
+        if self.gil_switch_interval_s is not None:
+            sys.setswitchinterval(self.gil_switch_interval_s)
         self.producer.start()
         self.producer.prefill(self.wait_s * self.producer.queue.maxsize)
         clock.start()
@@ -182,6 +194,7 @@ class ControlLoop:
                         break
         finally:
             self.producer.stop()
+            sys.setswitchinterval(switch_before)
         err = self.producer.error
         dim = len(ref[0]) if ref else 0
         return SimResult(
