@@ -146,7 +146,7 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=10)
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--boot", type=int, default=1000)
-    ap.add_argument("--tau-stab", type=float, default=0.096, help="Stage 2 threshold of examples/gate.toml")
+    ap.add_argument("--tau-stab", type=float, default=0.104, help="Stage 2 threshold of examples/gate.toml")
     args = ap.parse_args(argv)
     import pandas as pd
 
