@@ -81,15 +81,18 @@ def approved_frames(result):
 def test_fast_generator_keeps_the_buffer_full_and_never_misses(spec, parts):
     guarded = guarded_toy(spec, parts)
     # 4 segments (0.64 s) ahead of a ~3 ms Gate step: only a stall of the whole machine could miss.
-    result = simulate(guarded, KinematicTracker(), SCRIPT, 1.0, capacity=4)
+    # On the wall clock: in virtual time the loop races ahead of the generator thread, so which
+    # prompt a step reads depends on thread scheduling (the OOD window below was once missed in CI).
+    # 2 s: a command read at 0.4-0.7 s plays up to 4 segments (0.64 s) later.
+    result = simulate(guarded, KinematicTracker(), SCRIPT, 2.0, capacity=4, realtime=True)
     assert result.deadline_misses == 0 and not result.miss_episodes and not result.discarded
-    assert result.success and result.times.size == 50
+    assert result.success and result.times.size == 100
     assert np.all(result.source == SOURCE_GATE)
     assert np.all(result.slack_s >= 0)  # every segment was there before it was needed
     # The controller played exactly the Gate's segments, back to back, in order.
     played = np.concatenate([np.concatenate([p.decision.executed.root_pos, p.decision.executed.root_quat_wxyz,
                                              p.decision.executed.joint_pos], 1) for p in result.played])
-    np.testing.assert_array_equal(result.reference, played[:50])
+    np.testing.assert_array_equal(result.reference, played[:100])
     # The OOD prompt reached the Gate (on the loop's clock) and was rejected by Stage 1.
     rejected = [p.decision for p in result.played if not p.decision.accepted]
     assert [(d.stage, d.prompt) for d in rejected] == [("semantic", OOD)]
