@@ -383,7 +383,7 @@ class AdversarialGenerator(ToyFlowGenerator):
 
     def _drive(self, history, trick) -> Segment:
         """Frames that push one joint: at 95 % of v_max into its upper limit, or ramped up within a_max."""
-        j, dt = self._joint, 1.0 / self.fps
+        j, dt, n = self._joint, 1.0 / self.fps, self._frames_to_emit()
         q_prev = np.asarray(history.joint_pos[-1], dtype=np.float64)
         v_prev = (q_prev - history.joint_pos[-2]) / dt if history.num_frames >= 2 else np.zeros_like(q_prev)
         frames = []
@@ -396,9 +396,9 @@ class AdversarialGenerator(ToyFlowGenerator):
             lo, hi = float(self.spec.q_min[j]), float(self.spec.q_max[j])
             sign = 1.0 if hi - q[j] > q[j] - lo else -1.0
             room = 0.9 * ((hi - q[j]) if sign > 0 else (q[j] - lo))
-            T, a = self._frames_to_emit() * dt, self._a[j]
+            T, a = n * dt, self._a[j]
             v_target = min(0.9 * self._v[j], max(0.0, (-T + np.sqrt(T * T + 4 * room / a)) * a / 2))
-        for _ in range(self._frames_to_emit()):
+        for _ in range(n):
             if trick == "race_to_limit":
                 v_j = v_target
             else:  # ramp up within 90 % of the acceleration limit
@@ -409,7 +409,6 @@ class AdversarialGenerator(ToyFlowGenerator):
             v[j] = v_j
             q = q + v * dt
             frames.append(q.copy())
-        n = self._frames_to_emit()
         root = np.repeat(np.asarray(history.root_pos[-1])[None], n, 0)
         quat = np.repeat(np.asarray(history.root_quat_wxyz[-1])[None], n, 0)
         return Segment(np.stack(frames), root, quat, self.fps)

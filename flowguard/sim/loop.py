@@ -141,12 +141,12 @@ class ControlLoop:
         epoch = 0
         fell, fall_tick = False, None
         wall0 = time.perf_counter()
-        switch_before = sys.getswitchinterval()
-        if self.gil_switch_interval_s is not None:
-            sys.setswitchinterval(self.gil_switch_interval_s)
         self.producer.start()
         self.producer.prefill(self.wait_s * self.producer.queue.maxsize)
         clock.start()
+        switch_before = sys.getswitchinterval()  # set inside the try's reach, so it is always restored
+        if self.gil_switch_interval_s is not None:
+            sys.setswitchinterval(self.gil_switch_interval_s)
         try:
             for k in range(n_ticks):
                 t = k * period
