@@ -18,6 +18,7 @@ import csv
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -26,8 +27,10 @@ from .fidelity import ACCEPTED, HERE, fit_on_real_clips, measure, read_prompt_se
 SETS = {"heldout": HERE / "heldout_prompts.tsv", "dev": HERE / "dev_prompts.tsv"}
 
 
-def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=print) -> list[dict]:
-    """One dict per (variant, prompt) rollout; see the module docstring for the fields."""
+def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=print,
+             gen_kwargs: Optional[dict] = None) -> list[dict]:
+    """One dict per (variant, prompt) rollout; see the module docstring for the fields.
+    ``gen_kwargs`` go to :func:`load_pretrained` (e.g. ``guidance=GuidanceConfig(...)``)."""
     from flowguard.encoders import get_encoder
     from flowguard.kinematic import KinematicScreen
 
@@ -39,7 +42,7 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=pr
     emb = get_encoder("minilm").encode([p for _, p in rows])
     out = []
     for variant in variants:
-        gen = load_pretrained(variant, checkpoint=checkpoint)
+        gen = load_pretrained(variant, checkpoint=checkpoint, **(gen_kwargs or {}))
         t0 = time.time()
         for (action, prompt), e in zip(rows, emb):
             lat: list = []
@@ -123,9 +126,16 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--out", type=Path, required=True, help="CSV path (a .md summary is written next to it)")
+    ap.add_argument("--guidance", nargs="*", default=(), metavar="FIELD=VALUE",
+                    help="override GuidanceConfig fields of the checkpoint's teacher (e.g. lam_stab=0.1)")
     args = ap.parse_args(argv)
+    gen_kwargs = {}
+    if args.guidance:
+        from . import checkpoint_guidance
+
+        gen_kwargs["guidance"] = checkpoint_guidance(args.checkpoint, dict(kv.split("=", 1) for kv in args.guidance))
     rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, args.seed,
-                    log=lambda m: print(m, file=sys.stderr, flush=True))
+                    log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     keys = list(dict.fromkeys(k for r in rows for k in r))
     with open(args.out, "w", newline="") as fh:

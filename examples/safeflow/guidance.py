@@ -76,6 +76,13 @@ class GuidanceConfig:
     # Extra clearance (m) of the collision barrier on top of the sphere file's margin; 0 is the
     # paper's barrier, which is zero (no gradient) until the screen already flags the pair.
     col_buffer: float = 0.0
+    # Not in the paper: a barrier on the joint *speed and acceleration* limits that Stage 3 screens
+    # (relu(|dq| fps / v_max - rate_margin)^2 + the same for |d2q| fps^2 / a_max). 0 = the paper's
+    # cost. With ``lam_sm = lam_stab = 0`` the cost is barriers only: zero (no push) on a safe
+    # segment, so the clamped sign-like step no longer damps every motion toward holding still.
+    lam_rate: float = 0.0
+    rate_margin: float = 0.9
+    fps: float = 50.0
 
     def alpha(self, u: float) -> float:
         return self.alpha_start + (self.alpha_end - self.alpha_start) * float(u)
@@ -92,6 +99,16 @@ def joint_limits(kin: G1Kinematics) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(spec.q_min, float)[idx], np.asarray(spec.q_max, float)[idx]
     except Exception:  # the helper module may not exist yet; the URDF holds the same limits
         return kin.tree.lower.copy(), kin.tree.upper.copy()
+
+
+def rate_limits(kin: G1Kinematics) -> tuple[np.ndarray, np.ndarray]:
+    """(v_max rad/s, a_max rad/s^2) per joint of ``kin``, the limits flowguard's Stage 3 screens."""
+    from flowguard.robot import RobotSpec
+
+    spec = RobotSpec.g1()
+    names = list(spec.joint_names)
+    idx = [names.index(n) for n in kin.joint_names]
+    return np.asarray(spec.v_max, float)[idx], np.asarray(spec.a_max, float)[idx]
 
 
 def load_spheres(kin: G1Kinematics, path: Optional[Path] = None):
@@ -122,6 +139,9 @@ class PhysicsCost(nn.Module):
         self.register_buffer("s_rad", torch.tensor(rad, dtype=torch.float32))
         self.register_buffer("pairs", torch.tensor(pairs))
         self.margin = margin
+        vmax, amax = rate_limits(kin)
+        self.register_buffer("v_max", torch.tensor(vmax, dtype=torch.float32))
+        self.register_buffer("a_max", torch.tensor(amax, dtype=torch.float32))
 
     def terms(self, q: torch.Tensor, root: torch.Tensor, rpy: torch.Tensor, n_hist: int = 2) -> dict:
         """The four costs (B,) each on frames (B, T, 29), (B, T, 3), (B, T, 3); the first
@@ -138,12 +158,16 @@ class PhysicsCost(nn.Module):
         sm = (dq ** 2).sum((1, 2)) + self.cfg.beta_q * (d2q ** 2).sum((1, 2))
         dc, d2c = c.diff(dim=1)[:, n_hist - 1:], c.diff(n=2, dim=1)[:, n_hist - 2:]
         stab = (dc ** 2).sum((1, 2)) + self.cfg.beta_c * (d2c ** 2).sum((1, 2))
-        return {"lim": lim, "col": col, "sm": sm, "stab": stab}
+        fps, m = self.cfg.fps, self.cfg.rate_margin
+        rate = ((torch.relu(dq.abs() * fps / self.v_max - m) ** 2).sum((1, 2))
+                + (torch.relu(d2q.abs() * fps ** 2 / self.a_max - m) ** 2).sum((1, 2)))
+        return {"lim": lim, "col": col, "sm": sm, "stab": stab, "rate": rate}
 
     def forward(self, q, root, rpy, n_hist: int = 2) -> torch.Tensor:
         t = self.terms(q, root, rpy, n_hist)
         c = self.cfg
-        return c.lam_lim * t["lim"] + c.lam_col * t["col"] + c.lam_sm * t["sm"] + c.lam_stab * t["stab"]
+        total = c.lam_lim * t["lim"] + c.lam_col * t["col"] + c.lam_sm * t["sm"] + c.lam_stab * t["stab"]
+        return total + c.lam_rate * t["rate"] if c.lam_rate else total
 
 
 def segment_cost(cost: PhysicsCost, vae, z, cond, feat_mean, feat_std) -> torch.Tensor:

@@ -9,6 +9,7 @@ Writes ``safeflow.pt`` (a plain state dict, loads with ``weights_only=True``) an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ from .fk import G1Kinematics
 from .generator import SafeFlowModel
 from .guidance import GuidanceConfig, PhysicsCost
 from .reflow import reflow_loss, rollout_conditions, screen_pairs, teacher_pairs
+from .rollout_training import RolloutPool, chain_starts
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
 PARAPHRASES = Path(__file__).resolve().parent / "paraphrases.tsv"
@@ -62,6 +64,10 @@ def main(argv=None) -> int:
                     help="a safeflow.pt whose VAE and flow are kept: only reflow is redone")
     ap.add_argument("--guidance-clamp", type=float, default=GuidanceConfig().clamp)
     ap.add_argument("--lam-col", type=float, default=GuidanceConfig().lam_col)
+    ap.add_argument("--lam-sm", type=float, default=GuidanceConfig().lam_sm, help="teacher guidance: joint smoothness weight")
+    ap.add_argument("--lam-stab", type=float, default=GuidanceConfig().lam_stab, help="teacher guidance: CoM stability weight")
+    ap.add_argument("--lam-rate", type=float, default=GuidanceConfig().lam_rate,
+                    help="teacher guidance: joint speed/acceleration limit barrier (not in the paper; 0 = off)")
     ap.add_argument("--col-buffer", type=float, default=GuidanceConfig().col_buffer,
                     help="extra clearance (m) of the guidance collision barrier beyond the sphere margin")
     ap.add_argument("--rollout-pairs", type=int, default=0,
@@ -93,6 +99,12 @@ def main(argv=None) -> int:
                     help="temperature of the soft nearest-prompt reading of the text (0: the raw embedding)")
     ap.add_argument("--cfg", type=float, nargs=2, default=(5.0, 3.0), metavar=("START", "END"),
                     help="CFG scale of the teacher (and the flow/guided variants, stored in the checkpoint), u = 0 -> 1")
+    ap.add_argument("--rollout-share", type=float, default=0.5,
+                    help="flow: largest share of each batch from the model's own rollouts (ramped in over the "
+                         "second half of the flow steps; 0 = ground-truth histories only)")
+    ap.add_argument("--rollout-depth", type=int, default=3, help="flow: most primitives sampled before the target one")
+    ap.add_argument("--rollout-pool", type=int, default=2048, help="flow: rollout windows per pool refresh")
+    ap.add_argument("--rollout-refresh", type=int, default=200, help="flow: steps between pool refreshes")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
@@ -103,6 +115,7 @@ def main(argv=None) -> int:
         args.synthetic_stand, args.hist_noise, args.hist_drop, args.root_weight = 0, 0.0, 0.0, 1.0
         args.student_rollouts, args.layers = 0, 3
         args.onset_per_clip, args.onset_share, args.text_tau, args.dec_weight = 0, 0.0, 0.0, 0.0
+        args.rollout_share = 0.0
         args.paraphrases = Path("none")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -253,16 +266,51 @@ def main(argv=None) -> int:
         # and so its label, without the text); the target latent is re-encoded from
         # (perturbed history, true future), so the sample steers back to the data
         w[:, :2] = perturb(w[:, :2])
+        n_roll = rollout_rows()
+        if n_roll:
+            # the model's own histories with the clip's true next future (DART's rollout target)
+            rw, rt = rollout_state["pool"]
+            j = torch.randint(len(rw), (n_roll,))
+            w[-n_roll:], text[-n_roll:] = rw[j], rt[j]
         with torch.no_grad():
             z1 = (vae.encode(w)[0] - model.z_mean) / model.z_std
         hmask = torch.rand(args.batch) > args.hist_drop
+        if n_roll:
+            hmask[-n_roll:] = True
+        rollout_state["step"] += 1
         return rf_loss(model.flow, z1, w[:, :2], text, mask, hmask)
+
+    rollout_state = {"step": 0, "pool": None}
+    pool = None
+    if args.rollout_share > 0 and args.flow_steps > 0:
+        usable = tr.copy()
+        starts = {d: chain_starts(win, usable, d) for d in range(1, args.rollout_depth + 1)}
+        pool = RolloutPool(model, kin, fn, win.prompt_ids, emb, starts, win.weight, fps=50.0, cfg=tuple(args.cfg))
+        log("rollout chains: " + ", ".join(f"depth {d}: {len(v)}" for d, v in starts.items()))
+
+    def rollout_rows() -> int:
+        """Rows of this batch taken from the rollout pool: 0 in the first half, then ramped to the share."""
+        if pool is None:
+            return 0
+        step, half = rollout_state["step"], args.flow_steps // 2
+        if step < half:
+            return 0
+        if rollout_state["pool"] is None or (step - half) % args.rollout_refresh == 0:
+            model.flow.eval()
+            rw, rt, _ = pool.generate(args.rollout_pool, rng, _pick_prompts)
+            model.flow.train()
+            rollout_state["pool"] = (rw, rt)
+            if (step - half) % (10 * args.rollout_refresh) == 0:
+                log(f"  rollout pool refreshed at flow step {step}")
+        ramp = min(1.0, (step - half + 1) / max(1, (args.flow_steps - half) // 2))
+        return int(round(args.batch * args.rollout_share * ramp))
 
     flow_train(model.flow, args.flow_steps, 5e-4, flow_batch, "flow")
 
     # ---- physics-aware reflow --------------------------------------------------------------
     model.eval()
-    gcfg = GuidanceConfig(clamp=args.guidance_clamp, lam_col=args.lam_col, col_buffer=args.col_buffer)
+    gcfg = GuidanceConfig(clamp=args.guidance_clamp, lam_col=args.lam_col, col_buffer=args.col_buffer,
+                          lam_sm=args.lam_sm, lam_stab=args.lam_stab, lam_rate=args.lam_rate)
     cost = PhysicsCost(kin, gcfg)
     idx = draw(args.reflow_pairs)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
@@ -340,11 +388,12 @@ def main(argv=None) -> int:
                 "val_clips": list(VAL_CLIPS), "stand_prompts": list(STAND_PROMPTS),
                 "train_seconds": time.time() - t_start,
                 "cfg": list(args.cfg), "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col, "col_buffer": args.col_buffer,
+                "guidance": dataclasses.asdict(gcfg),
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
                                                           "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
-                                                          "text_tau", "dec_weight",
+                                                          "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
