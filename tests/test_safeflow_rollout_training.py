@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from examples.safeflow.data import FPS, T_FUT, T_HIST, Clip, Windows, default_motions_dir, load_clips
+from examples.safeflow.data import FPS, T_FUT, T_HIST, Windows, default_motions_dir, load_clips
 from examples.safeflow.features import decode, encode, euler_zyx_to_quat, foot_contacts, history_features
 from examples.safeflow.fk import G1Kinematics
 from examples.safeflow.rollout_training import chain_starts, next_history
