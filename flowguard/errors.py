@@ -96,6 +96,14 @@ class GeneratorError(FlowguardError, RuntimeError):
     """A generator broke the protocol (wrong shapes, non-finite output, raised)."""
 
 
+class Stage2WorkerError(FlowguardError, RuntimeError):
+    """The Stage 2 worker process died, could not build its field, or was not ready in time."""
+
+
+class ProducerProcessError(FlowguardError, RuntimeError):
+    """The Gate producer process of the closed loop died, could not build its Gate, or hung."""
+
+
 def require(module: str, extra: str):
     """Import an optional dependency or raise :class:`MissingDependencyError`.
 

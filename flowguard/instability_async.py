@@ -214,20 +214,35 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
                 return self._failed(job.uval, _describe(err), latency, job.token)
         if any(r is None for r in job.results):
             return self._failed(job.uval, "Stage 2 reading incomplete: a probe chunk did not run", latency, job.token)
-        g = np.concatenate([r.g for r in job.results], axis=1)  # (B, M)
-        nonfinite = np.any([r.nonfinite for r in job.results], axis=0)
+        return combine_chunks(self.tau_stab, [r.g for r in job.results], [r.nonfinite for r in job.results],
+                              int(sum(r.num_evals for r in job.results)), job.results[0].method, job.uval, latency,
+                              job.token)
+
+
+def combine_chunks(tau_stab: float, gs: List[np.ndarray], nonfinites: List[np.ndarray], num_evals: int,
+                   method: Optional[str], uval: float, latency_ms: float, token: int) -> InstabilityReading:
+    """The reading of one step from its probe chunks, exactly as from one batch of all M probes.
+
+    Args:
+        gs: per chunk, the (B, m_c) float64 sensitivities ``g`` of its probes (``g_m`` of one probe
+            does not depend on the others, so the chunks concatenate to the (B, M) of one batch).
+        nonfinites: per chunk, the (B,) bool rows with a non-finite latent, velocity or evaluation.
+        num_evals: velocity evaluations per batch row, all chunks.
+    """
+    g = np.concatenate(gs, axis=1)  # (B, M)
+    nonfinite = np.any(nonfinites, axis=0)
+    with np.errstate(invalid="ignore"):
         R = np.sqrt(np.mean((g - g.mean(axis=1, keepdims=True)) ** 2, axis=1))
-        R = np.where(nonfinite | ~np.isfinite(R), np.inf, R)
-        i = int(np.argmax(R))
-        Ri = float(R[i])
-        bad = bool(nonfinite.any())
-        triggered = bad or not Ri <= self.tau_stab
-        if bad:
-            reason = "non-finite latent or velocity: R = inf"
-        elif triggered:
-            reason = f"R {Ri:.4g} > tau_stab {self.tau_stab:.4g}"
-        else:
-            reason = f"R {Ri:.4g} <= tau_stab {self.tau_stab:.4g}"
-        evals = int(sum(r.num_evals for r in job.results))  # per batch row, all chunks
-        return InstabilityReading(Ri, float(np.mean(g[i])), job.uval, True, bad, triggered, None, reason, latency,
-                                  job.results[0].method, evals, job.token)
+    R = np.where(nonfinite | ~np.isfinite(R), np.inf, R)
+    i = int(np.argmax(R))
+    Ri = float(R[i])
+    bad = bool(nonfinite.any())
+    triggered = bad or not Ri <= tau_stab
+    if bad:
+        reason = "non-finite latent or velocity: R = inf"
+    elif triggered:
+        reason = f"R {Ri:.4g} > tau_stab {tau_stab:.4g}"
+    else:
+        reason = f"R {Ri:.4g} <= tau_stab {tau_stab:.4g}"
+    return InstabilityReading(Ri, float(np.mean(g[i])), uval, True, bad, triggered, None, reason, latency_ms,
+                              method, num_evals, token)

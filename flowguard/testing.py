@@ -44,6 +44,8 @@ class ToyFlowGenerator:
         speed_fraction: share of the joint speed limits the decoder may use.
         fault: one of :data:`FAULTS`, to break the protocol on purpose.
         seed: seed of the fixed random weights.
+        probe_delay_s: a sleep in each velocity call from outside the generator's own ODE step
+            (Stage 2's probes), s: a slow Stage 2 worker for tests of late readings.
     """
 
     history_frames = 2
@@ -52,7 +54,7 @@ class ToyFlowGenerator:
 
     def __init__(self, spec=None, embedding_dim: int = 384, *, instability: float = 0.0, nfe: int = 4,
                  amplitude: float = 0.25, speed_fraction: float = 0.3, fault: Optional[str] = None,
-                 slow_s: float = 0.2, seed: int = 0):
+                 slow_s: float = 0.2, seed: int = 0, probe_delay_s: float = 0.0):
         if fault not in FAULTS:
             raise ValueError(f"fault must be one of {FAULTS}, got {fault!r}")
         if spec is None:
@@ -72,6 +74,7 @@ class ToyFlowGenerator:
         self.slow_s = float(slow_s)
         self.calls = 0
         self._integrating = False
+        self._probe_delay_s = float(probe_delay_s)  # private: not part of the field's fingerprint
         self._P = rng.standard_normal((self.latent_dim, self.embedding_dim)) / np.sqrt(self.embedding_dim)
         self._W = rng.standard_normal((self.latent_dim, self.latent_dim)) / np.sqrt(self.latent_dim)
         q_min, q_max = np.asarray(spec.q_min), np.asarray(spec.q_max)
@@ -89,6 +92,8 @@ class ToyFlowGenerator:
         if self.fault == "velocity_raise" and not self._integrating:
             # Only calls from outside the generator's own ODE step (Stage 2's probes) fail.
             raise RuntimeError("injected fault: velocity field raised")
+        if self._probe_delay_s > 0 and not self._integrating:
+            time.sleep(self._probe_delay_s)
         z = np.asarray(z, dtype=np.float64)
         v = (np.asarray(cond) - z) + self.instability * np.tanh(z @ self._W.T)
         if self.fault == "velocity_nan":
