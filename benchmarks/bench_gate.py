@@ -14,7 +14,11 @@ seeds, for two set-ups interleaved step by step (so a busy machine slows both al
 Prints per set-up a markdown table of per-stage latency and the total added by the Gate
 (median and p99, ms) and the ratio gated / bare (medians).
 
-    python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2]
+* ``process2``: :class:`flowguard.instability_process.ProcessInstabilityMonitor`, the probes in a
+  worker process holding its own copy of the field (built from ``examples.safeflow:load_pretrained``),
+  ``--process-parts`` chunks shared between the worker and the caller.
+
+    python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2,process2]
     python benchmarks/bench_gate.py --estimate [--steps 200]
 
 ``--estimate`` measures, on one thread and by thread CPU time (which a busy machine inflates far
@@ -41,22 +45,29 @@ SETUPS = {
     "serial1": (1, False),
     "serial2": (2, False),
     "concurrent2": (1, True),  # two Python threads (caller + Stage 2 worker), one torch thread each
+    "process2": (1, "process"),  # the caller + a Stage 2 worker process, one torch thread each
 }
 LABELS = {
     "serial1": "1 thread: torch 1 thread, serial Stage 2",
     "serial2": "2 threads, serial: torch 2 intra-op threads, serial Stage 2",
     "concurrent2": "2 threads, concurrent: caller + Stage 2 worker, torch 1 thread each",
+    "process2": "2 processes: caller + Stage 2 worker process (work sharing), torch 1 thread each",
 }
 
 
-def monitor_like(monitor, *, concurrent: bool, parts: int, method=None):
-    """A Stage 2 monitor with ``monitor``'s settings: concurrent or serial, optionally another method."""
+def monitor_like(monitor, *, concurrent, parts: int, method=None, field=None, num_probes=None):
+    """A Stage 2 monitor with ``monitor``'s settings: concurrent, in a process or serial, optionally another method."""
     from flowguard.instability import InstabilityMonitor
     from flowguard.instability_async import ConcurrentInstabilityMonitor
+    from flowguard.instability_process import ProcessInstabilityMonitor
 
     s = monitor.sensitivity
-    kwargs = dict(tau_stab=monitor.tau_stab, probe_time=monitor.probe_time, num_probes=monitor.num_probes,
-                  method=method or s.method, seed=s.seed, delta=s.delta, dtype=s.dtype)
+    kwargs = dict(tau_stab=monitor.tau_stab, probe_time=monitor.probe_time,
+                  num_probes=num_probes or monitor.num_probes, method=method or s.method, seed=s.seed, delta=s.delta,
+                  dtype=s.dtype)
+    if concurrent == "process":
+        kwargs.pop("dtype")
+        return ProcessInstabilityMonitor(field, parts=parts, **kwargs)
     if concurrent:
         return ConcurrentInstabilityMonitor(parts=parts, **kwargs)
     return InstabilityMonitor(**kwargs)
@@ -71,6 +82,11 @@ def main() -> None:
                         help=f"comma-separated, from {', '.join(SETUPS)}")
     parser.add_argument("--parts", type=int, default=1,
                         help="probe chunks of the concurrent monitor (1 suits a generator that probes before its forward)")
+    parser.add_argument("--process-parts", type=int, default=1,
+                        help="probe chunks of the process monitor (the worker claims from the first, the caller "
+                             "takes the rest when the generator returns)")
+    parser.add_argument("--num-probes", type=int, default=None,
+                        help="M, probes per reading (default: the configured 16, the paper's setting)")
     parser.add_argument("--switch-interval", type=float, default=None,
                         help="sys.setswitchinterval for the run, s (Python's default 0.005; the threads of the "
                              "concurrent set-up hand the GIL back and forth at every torch op)")
@@ -93,6 +109,7 @@ def main() -> None:
 
     from flowguard.commands.demo import default_gate
     from flowguard.config import load_generator
+    from flowguard.instability_process import VelocityFieldSpec
     from flowguard.testing import ToyFlowGenerator
 
     runs = {}
@@ -100,9 +117,14 @@ def main() -> None:
         threads, concurrent = SETUPS[name]
         torch.set_num_threads(threads)
         gate = default_gate(app_dir=ROOT)
-        if concurrent or args.method:
-            gate.instability = monitor_like(gate.instability, concurrent=concurrent, parts=args.parts,
-                                            method=args.method)
+        if concurrent or args.method or args.num_probes:
+            field = VelocityFieldSpec("examples.safeflow:load_pretrained", {"variant": args.variant, "num_threads": 1},
+                                      app_dir=str(ROOT))
+            if args.generator == "toy":
+                field = VelocityFieldSpec("flowguard.testing:ToyFlowGenerator", {"embedding_dim": gate.encoder.dim})
+            parts = args.process_parts if concurrent == "process" else args.parts
+            gate.instability = monitor_like(gate.instability, concurrent=concurrent, parts=parts,
+                                            method=args.method, field=field, num_probes=args.num_probes)
         if args.generator == "reference":
             generator = load_generator({"factory": "examples.safeflow:load_pretrained",
                                         "kwargs": {"variant": args.variant, "num_threads": None}}, app_dir=ROOT)
@@ -110,7 +132,10 @@ def main() -> None:
         else:
             generator = ToyFlowGenerator(gate.kinematic.spec, embedding_dim=gate.encoder.dim)
             label = "ToyFlowGenerator"
-        runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=gate.wrap(generator, seed=0),
+        guarded = gate.wrap(generator, seed=0)
+        if concurrent == "process":
+            guarded.monitor.start()  # wait until the worker has built its field
+        runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=guarded,
                           bare=[], gated=[], stages={s: [] for s in ("semantic", "generator", "instability", "kinematic")})
     prompts = ["walk forward", "squat down", "dance with the arms", "stand still"]
     any_gate = next(iter(runs.values()))["gate"]
@@ -142,7 +167,8 @@ def main() -> None:
         return f"| {text} | {med:.3f} | {p99:.3f} | {ratio} |"
 
     print(f"Gate overhead, {label}, {args.steps} steps per set-up, set-ups interleaved step by step; "
-          f"Stage 2 method {args.method or 'as configured'}, {args.parts} chunk(s) when concurrent, "
+          f"Stage 2 method {args.method or 'as configured'}, M = {args.num_probes or 'as configured'}, "
+          f"{args.parts} chunk(s) when concurrent, {args.process_parts} in a process, "
           f"GIL switch interval {sys.getswitchinterval() * 1e3:.2f} ms\n")
     for name, run in runs.items():
         bare, gated = run["bare"], run["gated"]
@@ -153,10 +179,16 @@ def main() -> None:
         for s, xs in run["stages"].items():
             if xs:
                 note = " (its own wall time, overlapping the rest)" if s == "instability" and SETUPS[name][1] else ""
+                if s == "instability" and SETUPS[name][1] == "process":
+                    note = " (from the probe to the reading, overlapping the rest)"
                 print(row(f"  stage: {s}{note}", xs))
         print(row("gated step (total)", gated, bare))
         print(row("added by the Gate", np.asarray(gated) - np.asarray(bare)))
         print()
+    for run in runs.values():
+        close = getattr(run["guarded"].monitor, "close", None)
+        if close is not None:
+            close()
 
 
 def estimate(args) -> None:

@@ -79,18 +79,32 @@ def field_fingerprint(fn: Callable) -> str:
 class FieldWatch:
     """Whether a field's weights may have changed since :meth:`mark` (cheap, checked every step).
 
-    Torch tensors are watched by identity, data pointer and version counter (an in-place write,
-    an optimiser step or ``load_state_dict`` bumps it); numpy arrays by identity and a copy of
-    their contents (numpy keeps no version).
+    Each step: the field is the same object, its owner's attributes are the same objects, its
+    public float/str settings are unchanged, and every tensor :meth:`mark` found keeps its data
+    pointer and version counter (an in-place write, an optimiser step or ``load_state_dict`` bumps
+    it); numpy arrays keep their contents (numpy keeps no version). A parameter *object* replaced
+    inside a sub-module is found by the full walk every ``full_every`` calls.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, full_every: int = 100) -> None:
+        self.full_every = int(full_every)
         self._fn_key: Any = None
+        self._attrs: list = []
         self._marks: list = []
         self._settings: list = []
+        self._calls = 0
+
+    @staticmethod
+    def _key(fn: Callable) -> tuple:
+        return id(getattr(fn, "__self__", None)), id(getattr(fn, "__func__", fn))
+
+    @staticmethod
+    def _attr_ids(fn: Callable) -> list:
+        owner = getattr(fn, "__self__", None)
+        return [(k, id(v)) for k, v in sorted(getattr(owner, "__dict__", {}).items())] if owner is not None else []
 
     def mark(self, fn: Callable) -> None:
-        self._fn_key = (id(getattr(fn, "__self__", None)), id(getattr(fn, "__func__", fn)))
+        self._fn_key, self._attrs, self._settings, self._calls = self._key(fn), self._attr_ids(fn), field_settings(fn), 0
         marks = []
         for _, value in field_arrays(fn):
             if _is_tensor(value):
@@ -98,21 +112,20 @@ class FieldWatch:
             else:
                 marks.append((value, None, None, np.array(value, copy=True)))
         self._marks = marks
-        self._settings = field_settings(fn)
 
     def changed(self, fn: Callable) -> bool:
         """True when ``fn`` is another field than the one marked, or any of its weights changed."""
-        if self._fn_key != (id(getattr(fn, "__self__", None)), id(getattr(fn, "__func__", fn))):
+        self._calls += 1
+        if self._key(fn) != self._fn_key or self._attr_ids(fn) != self._attrs or field_settings(fn) != self._settings:
             return True
-        arrays = field_arrays(fn)
-        if len(arrays) != len(self._marks) or field_settings(fn) != self._settings:
-            return True
-        for (_, value), (old, ptr, version, saved) in zip(arrays, self._marks):
-            if value is not old:
-                return True
+        for value, ptr, version, saved in self._marks:
             if saved is None:
                 if value.data_ptr() != ptr or value._version != version:
                     return True
             elif not np.array_equal(value, saved):
+                return True
+        if self._calls % self.full_every == 0:
+            arrays = field_arrays(fn)
+            if len(arrays) != len(self._marks) or any(a is not m[0] for (_, a), m in zip(arrays, self._marks)):
                 return True
         return False

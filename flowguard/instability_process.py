@@ -327,7 +327,9 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
             dtype). ``method="auto"`` is resolved on the first probed call, measured here and
             synchronously (like :meth:`warm_up`), then fixed.
         parts: chunks the M probes are split into (>= 1, each of >= 2 probes); the worker claims
-            them from the first, closing the probe evaluates the unclaimed ones here.
+            them from the first, closing the probe evaluates the unclaimed ones here. 1 (the
+            default) suits a small field whose call has a large fixed cost (the reference model:
+            ~3 ms for 1 row, ~10 ms for 32) and a generator that probes before its forward.
         timeout_ms: longest wait when the probe is closed for the worker's chunks, ms.
         startup_timeout_s: longest wait for the worker to build its field, s.
         start_method: ``"spawn"`` or ``"forkserver"`` (never ``"fork"``: torch's threads).
@@ -337,7 +339,7 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
     """
 
     def __init__(self, field: VelocityFieldSpec, tau_stab: float = 5.0, probe_time: float = 0.0,
-                 num_probes: int = 16, method: str = "auto", seed: Optional[int] = None, *, parts: int = 2,
+                 num_probes: int = 16, method: str = "auto", seed: Optional[int] = None, *, parts: int = 1,
                  timeout_ms: float = 1000.0, startup_timeout_s: float = 120.0, start_method: str = "spawn",
                  **kwargs):
         if not isinstance(field, VelocityFieldSpec):

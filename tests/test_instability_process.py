@@ -219,3 +219,33 @@ def test_bad_arguments():
         ProcessInstabilityMonitor(toy_spec(), num_probes=16, parts=9)
     with pytest.raises(ConfigError, match="VelocityFieldSpec"):
         ProcessInstabilityMonitor(TOY)
+
+
+def test_process_R_equals_the_serial_monitor_on_the_reference_model():
+    """The worker builds the reference SafeFlow model from its import string: same weights, same R."""
+    from pathlib import Path
+
+    from flowguard.config import load_generator
+
+    root = Path(__file__).resolve().parents[1]
+    if not (root / "examples" / "safeflow" / "checkpoint").exists():
+        pytest.skip("the reference SafeFlow checkpoint is not in this checkout")
+    factory = {"factory": "examples.safeflow:load_pretrained", "kwargs": {"variant": "reflow", "num_threads": 1}}
+    gen = load_generator(factory, app_dir=root)
+    mon = monitor(VelocityFieldSpec(factory["factory"], factory["kwargs"], app_dir=str(root)), seed=5, parts=1)
+    try:
+        seen = {}
+        gen.sample(gen.initial_history(), np.linspace(-1, 1, 384).astype(np.float32), seed=0,
+                   probe=lambda fn, z, u, cond, v=None: seen.update(fn=fn, z=z, u=u, cond=cond))
+        mon.begin_step()
+        mon(seen["fn"], seen["z"], seen["u"], seen["cond"])
+        time.sleep(0.1)  # the generator's forward: the worker claims the chunk meanwhile
+        reading = mon.end_step()
+        assert set(mon._worker.results) == {0}, "the worker should have computed the reading"
+        probes = np.random.default_rng(5).standard_normal((16, 64))
+        ref = DirectionalSensitivity(seen["fn"], 16, "central-diff")(seen["z"], seen["u"], seen["cond"], probes=probes)
+        assert reading.error is None, reading.reason
+        assert reading.R == pytest.approx(float(ref.R[0]), rel=1e-5)
+        assert reading.g_mean == pytest.approx(float(ref.g_mean[0]), rel=1e-5, abs=1e-7)
+    finally:
+        mon.close()
