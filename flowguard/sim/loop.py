@@ -98,7 +98,8 @@ class ControlLoop:
     """Consume approved segments at ``fps``; hold (braking) and count a miss when none is ready.
 
     Args:
-        producer: the :class:`GateProducer` (started and stopped by :meth:`run`).
+        producer: the :class:`GateProducer` or a
+            :class:`~flowguard.sim.producer_process.ProcessGateProducer` (started and stopped by :meth:`run`).
         tracker: ``reset(q0)`` / ``step(frame)`` (see :mod:`flowguard.sim.tracking`).
         hold: a :class:`~flowguard.sim.hold.DecelerationHold`.
         seconds: simulated session length, s.
@@ -124,12 +125,11 @@ class ControlLoop:
         self._pending: Optional[PlannedSegment] = None
 
     def run(self) -> SimResult:
-        guarded = self.producer.guarded
         clock = self.producer.clock
-        fps = float(guarded.generator.fps)
+        fps = float(self.producer.fps)
         period = 1.0 / fps
-        keep = max(int(guarded.generator.history_frames), 2)
-        executed = guarded.state.history.tail(keep)
+        keep = max(int(self.producer.history_frames), 2)
+        executed = self.producer.initial_history.tail(keep)
         n_ticks = int(round(self.seconds * fps))
 
         self.tracker.reset(frame_of(executed, executed.num_frames - 1))

@@ -88,6 +88,19 @@ class GateProducer:
         with self._lock:
             return self._epoch
 
+    @property
+    def fps(self) -> float:
+        return float(self.guarded.generator.fps)
+
+    @property
+    def history_frames(self) -> int:
+        return int(self.guarded.generator.history_frames)
+
+    @property
+    def initial_history(self) -> Segment:
+        """The frames the session starts from (read before :meth:`start`)."""
+        return self.guarded.state.history
+
     def start(self) -> None:
         self._thread.start()
 

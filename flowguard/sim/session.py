@@ -1,13 +1,14 @@
-"""One closed-loop session: a guarded generator, a producer thread, the control loop."""
+"""One closed-loop session: a guarded generator, a producer (thread or process), the control loop."""
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence, Tuple
+from typing import Any, Callable, Optional, Sequence, Tuple
 
 from .clock import RealTimeClock, VirtualClock
 from .hold import DecelerationHold
 from .loop import ControlLoop, SimResult
 from .producer import GateProducer, PlannedSegment
+from .producer_process import GuardedFactory, ProcessGateProducer
 
 
 def simulate(
@@ -21,6 +22,7 @@ def simulate(
     hold: Optional[DecelerationHold] = None,
     on_decision: Optional[Callable[[PlannedSegment], None]] = None,
     wait_s: float = 10.0,
+    process: Optional[GuardedFactory] = None,
 ) -> SimResult:
     """Run ``script`` through ``guarded`` (a GuardedGenerator) into ``tracker`` for ``seconds``.
 
@@ -34,8 +36,18 @@ def simulate(
         hold: the deadline-miss hold (default: braking within half the robot's acceleration limits).
         on_decision: called (in the generator thread) with each planned segment.
         wait_s: virtual time only: longest wall wait for one segment before the tick is a miss.
+        process: step the Gate in a child process that builds its own guarded generator from this
+            factory (:class:`~flowguard.sim.producer_process.ProcessGateProducer`; ``guarded`` then
+            only gives the start, the frame rate and the robot, and must be the same session);
+            None: a thread of this process steps ``guarded``.
     """
     clock = RealTimeClock() if realtime else VirtualClock()
     hold = hold if hold is not None else DecelerationHold.for_robot(guarded.gate.kinematic.spec)
-    producer = GateProducer(guarded, script, clock, capacity=capacity, on_decision=on_decision)
+    producer: Any
+    if process is not None:
+        producer = ProcessGateProducer(process, script, clock, capacity=capacity, on_decision=on_decision,
+                                       initial_history=guarded.state.history, fps=float(guarded.generator.fps),
+                                       history_frames=int(guarded.generator.history_frames))
+    else:
+        producer = GateProducer(guarded, script, clock, capacity=capacity, on_decision=on_decision)
     return ControlLoop(producer, tracker, hold, seconds=seconds, wait_s=wait_s).run()
