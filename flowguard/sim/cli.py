@@ -20,6 +20,9 @@ def add_arguments(p) -> None:
     g.add_argument("--realtime", action="store_true",
                    help="with --sim: pace the loop on the wall clock (default: simulated time, margin measured)")
     g.add_argument("--buffer", type=int, default=3, help="with --sim: approved segments buffered ahead (default 3)")
+    g.add_argument("--producer", choices=("process", "thread"), default="process",
+                   help="with --sim: step the Gate in its own process (default: it builds its own Gate from the "
+                        "config, so the 50 Hz loop never waits for its GIL) or in a thread of this one (dry runs)")
     g.add_argument("--video-fps", type=float, default=12.5, help="with --video: frames per second of the video")
     g.add_argument("--video-size", default="320x240", help="with --video: WIDTHxHEIGHT in pixels")
 
@@ -60,21 +63,31 @@ def run_sim(args, gate, generator, name: str, config) -> int:
     if args.buffer < 1:
         raise ConfigError(f"--buffer must be >= 1; got {args.buffer}")
     clock = "wall clock" if args.realtime else "simulated time"
+    process = None
+    if getattr(args, "producer", "process") == "process":
+        from .producer_process import GuardedFactory
+
+        app_dir = str(Path(args.app_dir).resolve())
+        process = GuardedFactory("flowguard.sim.producer_process:guarded_from_config",
+                                 {"config": None if config is None else str(Path(config).resolve()), "app_dir": app_dir,
+                                  "seed": seed, "toy": bool(getattr(args, "toy", False))}, app_dir=app_dir)
     print(f"flowguard demo --sim: generator {name}, tracker {spec['factory']}, {args.seconds:.0f} s at "
-          f"{generator.fps:.0f} Hz on {clock}, buffer {args.buffer} segments -> {out}")
+          f"{generator.fps:.0f} Hz on {clock}, buffer {args.buffer} segments, Gate in a "
+          f"{'process' if process else 'thread'} -> {out}")
     print("step   time  prompt                         ran instead       decision stage       scores                      latency")
     result = simulate(
         guarded, tracker, DEFAULT_SCRIPT, args.seconds, realtime=args.realtime, capacity=args.buffer,
-        on_decision=lambda item: print(item.decision.summary_line(), flush=True),
+        on_decision=lambda item: print(item.decision.summary_line(), flush=True), process=process,
     )
-    data = report.write(result, out, info={"generator": name, "tracker": spec["factory"], "buffer_segments": args.buffer})
+    data = report.write(result, out, info={"generator": name, "tracker": spec["factory"], "buffer_segments": args.buffer,
+                                           "producer": "process" if process else "thread"})
     m = data["margin_ms"]
     print(f"\nsuccess={data['success']} min_pelvis_height={data['min_pelvis_height']:.3f} m "
           f"deadline_misses={data['deadline_misses']} stale={data['stale_segments_discarded']} "
           f"margin p50={m['p50']:.1f} ms p1={m['p1']:.1f} ms min={m['min']:.1f} ms of {m['budget']:.0f} ms "
           f"buffer slack min={data['buffer_slack_ms']['min']:.0f} ms")
     if result.producer_error:
-        print(f"generator thread failed: {result.producer_error}", file=sys.stderr)
+        print(f"generator {'process' if process else 'thread'} failed: {result.producer_error}", file=sys.stderr)
     if args.video:
         from .video import render_session
 

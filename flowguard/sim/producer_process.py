@@ -395,7 +395,11 @@ class ProcessGateProducer:
         except (OSError, ValueError, AttributeError) as exc:
             if self._error is None:
                 self._error = ProducerProcessError(f"cannot resync the Gate producer process ({type(exc).__name__})")
-        while self.queue.local:  # free the child if it waits for a slot held by now-stale segments
+        # Free the child if it waits for a slot held by now-stale segments: those buffered here and
+        # those already in the pipe (segments still in flight are discarded by the controller).
+        while self._conn is not None and self._error is None and self._conn.poll(0) and self._receive(0.0):
+            pass
+        while self.queue.local:
             self.queue._take()
         return self._epoch
 
@@ -420,7 +424,8 @@ class ProcessGateProducer:
             header, tree = arraywire.decode(self._conn.recv_bytes())
         except (EOFError, OSError) as exc:
             if self._error is None and not self._stopping:
-                self._error = ProducerProcessError(f"the Gate producer's pipe broke ({type(exc).__name__})")
+                self._error = ProducerProcessError(f"the Gate producer process died (its pipe broke: "
+                                                   f"{type(exc).__name__}; exit code {self._process.exitcode})")
             return False
         kind = header.get("kind")
         if kind == "item":
