@@ -190,7 +190,7 @@ class _Worker:
     """The worker process and its side of the protocol (owned by one monitor)."""
 
     def __init__(self, spec: VelocityFieldSpec, start_method: str):
-        ctx = multiprocessing.get_context(start_method)
+        ctx: Any = multiprocessing.get_context(start_method)  # a SpawnContext / ForkServerContext
         self.claim = ctx.RawArray("q", 2)
         self.claim[0], self.claim[1] = -1, 1 << 30
         self.lock = ctx.Lock()

@@ -103,15 +103,20 @@ def test_another_session_in_the_child_is_refused():
     assert not result.success and "another history" in result.producer_error
 
 
-def test_no_orphan_producer_process():
+def test_the_buffer_is_bounded_and_no_producer_process_outlives_stop():
     from flowguard.sim.clock import VirtualClock
     from flowguard.sim.producer_process import ProcessGateProducer
 
     g = toy_guarded()
-    p = ProcessGateProducer(factory(), WALK, VirtualClock(), initial_history=g.state.history, fps=50.0,
+    p = ProcessGateProducer(factory(), WALK, VirtualClock(), capacity=2, initial_history=g.state.history, fps=50.0,
                             history_frames=2)
     p.start()
     assert p.error is None and _alive(p.pid)
+    assert p.prefill(20.0) == 2
+    time.sleep(0.3)  # ~100 fast Gate steps' time: the child must be blocked on the full buffer
+    while p._receive(0.0):
+        pass
+    assert p.queue.qsize() == 2, "the child ran more than `capacity` segments ahead"
     pid = p.pid
     p.stop()
     assert not _alive(pid)

@@ -41,7 +41,7 @@ import time
 import traceback
 import weakref
 from types import SimpleNamespace
-from typing import Callable, Deque, Optional, Sequence, Tuple
+from typing import Any, Callable, Deque, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -316,7 +316,7 @@ class ProcessGateProducer:
             raise ConfigError(f"startup_timeout_s must be a positive number; got {startup_timeout_s!r}")
         self.factory = factory
         self.script = [(float(t), str(p)) for t, p in script]
-        self._ctx = multiprocessing.get_context(start_method)
+        self._ctx: Any = multiprocessing.get_context(start_method)  # a SpawnContext / ForkServerContext
         self._shared = self._ctx.RawArray("d", 4)
         self._shared[_PREFILLING] = 1.0
         self.clock = SharedClock(clock, self._shared)
@@ -330,8 +330,8 @@ class ProcessGateProducer:
         self._ready = False
         self._error: Optional[BaseException] = None
         self._epoch = 0
-        self._process = None
-        self._conn = None
+        self._process: Any = None
+        self._conn: Any = None
         self._stopping = False
         self._finalizer: Optional[weakref.finalize] = None
 
