@@ -128,8 +128,9 @@ def test_a_killed_worker_is_a_rejection_not_a_hang(spec):
 
 
 def test_a_late_reading_is_a_rejection_and_is_never_read_for_a_later_step(spec):
-    gen = ToyFlowGenerator(spec, embedding_dim=DIM)
-    mon = monitor(toy_spec(probe_delay_s=0.4), parts=1, timeout_ms=50.0)
+    # A nonlinear field (instability > 0), so R differs between the two steps' latents.
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM, instability=2.0)
+    mon = monitor(toy_spec(instability=2.0, probe_delay_s=0.4), parts=1, timeout_ms=50.0)
     try:
         z0, cond = inputs(gen, 1)
         mon.begin_step()
@@ -150,6 +151,8 @@ def test_a_late_reading_is_a_rejection_and_is_never_read_for_a_later_step(spec):
         rng.standard_normal((16, gen.latent_dim))  # step 0's probes
         probes = rng.standard_normal((16, gen.latent_dim))
         R = DirectionalSensitivity(gen.velocity, 16, "central-diff")(z1, 0.0, cond, probes=probes).R[0]
+        R0 = DirectionalSensitivity(gen.velocity, 16, "central-diff")(z0, 0.0, cond, probes=probes).R[0]
+        assert abs(R - R0) > 1e-3 * R  # a leaked reading of step 0 would show
         assert fresh.error is None and fresh.step == late.step + 1
         assert fresh.R == pytest.approx(float(R), rel=1e-9)
     finally:
