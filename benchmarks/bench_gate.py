@@ -210,7 +210,9 @@ def estimate(args) -> None:
     full = DirectionalSensitivity(None, 16, method, seed=0)
     half = DirectionalSensitivity(None, 8, method, seed=1)
     emb = gate.encoder.encode(["walk forward"])[0]
-    rows = {k: [] for k in ("pre", "post", "stage3", "probe16", "probe8")}
+    from flowguard import arraywire
+
+    rows = {k: [] for k in ("pre", "post", "stage3", "probe16", "probe8", "message")}
     seen = {}
 
     def hook(fn, z, u, cond, v=None):
@@ -228,8 +230,12 @@ def estimate(args) -> None:
         t3 = time.thread_time()
         half._evaluate(seen["fn"], seen["z"], seen["u"], seen["cond"], None, seen["v"])
         t4 = time.thread_time()
+        # what the process monitor adds to the generator's thread at the hook: encoding the step's inputs
+        arraywire.decode(arraywire.encode({"kind": "probe"}, {"z": seen["z"], "u": seen["u"], "cond": seen["cond"],
+                                                              "probes": [np.zeros((16, 64))]}))
+        t5 = time.thread_time()
         if i >= 10:
-            for k, x in zip(rows, (seen["t"] - t0, t1 - seen["t"], t2 - t1, t3 - t2, t4 - t3)):
+            for k, x in zip(rows, (seen["t"] - t0, t1 - seen["t"], t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
                 rows[k].append(x * 1e3)
     m = {k: float(np.median(v)) for k, v in rows.items()}
     bare = m["pre"] + m["post"]
@@ -243,6 +249,12 @@ def estimate(args) -> None:
     for parts, chunk in ((1, m["probe16"]), (2, m["probe8"])):
         total = concurrent_critical_path(m["pre"], m["post"], m["stage3"], chunk, parts)
         print(f"| gated, concurrent, {parts} chunk(s) of {16 // parts} probes | {total:.3f} | {total / bare:.2f}x |")
+    # process monitor, 1 chunk: the inputs are encoded at the hook (on the generator's thread), the
+    # worker decodes them, runs the probes and the reading comes back (its decode ~ a third of the message)
+    total = concurrent_critical_path(m["pre"] + m["message"], m["post"], m["stage3"], m["probe16"] + m["message"], 1)
+    print(f"| gated, worker process, 1 chunk of 16 probes (+ messages) | {total:.3f} | {total / bare:.2f}x |")
+    total = concurrent_critical_path(m["pre"] + m["message"], m["post"], m["stage3"], m["probe8"] + m["message"], 1)
+    print(f"| gated, worker process, M = 8 instead of 16 (not the paper's setting) | {total:.3f} | {total / bare:.2f}x |")
 
 
 def concurrent_critical_path(pre: float, post: float, stage3: float, chunk: float, parts: int) -> float:
