@@ -78,7 +78,7 @@ def test_process_producer_in_real_time_plays_the_gate_segments_in_order():
 def test_a_dead_producer_process_leaves_the_robot_holding_and_the_run_unsuccessful():
     t0 = time.perf_counter()
     result = simulate(toy_guarded(), KinematicTracker(), WALK, 1.0, capacity=1, wait_s=5.0,
-                      process=factory(crash_after=4))
+                      process=factory(crash_after=2))
     assert time.perf_counter() - t0 < 20  # the sentinel, not wait_s per tick
     assert not result.success and "died" in result.producer_error
     assert result.deadline_misses > 0 and result.source[-1] == SOURCE_HOLD

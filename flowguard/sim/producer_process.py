@@ -404,7 +404,15 @@ class ProcessGateProducer:
         return self._epoch
 
     def stop(self, timeout: float = 5.0) -> None:
-        """End the child (asked to stop, then terminated and killed if it lingers)."""
+        """End the child (asked to stop, then terminated and killed if it lingers).
+
+        A child that died during the session is found here at the latest (and stays in :attr:`error`),
+        so a session whose producer died near its end is not reported successful.
+        """
+        if self._process is not None and not self._stopping:
+            while self._conn is not None and self._error is None and self._conn.poll(0) and self._receive(0.0):
+                pass  # its last words (an "error" message) first
+            _ = self.error
         self._stopping = True
         if self._finalizer is not None:
             self._finalizer()
