@@ -135,7 +135,10 @@ def main() -> None:
         guarded = gate.wrap(generator, seed=0)
         if concurrent == "process":
             guarded.monitor.start()  # wait until the worker has built its field
-        runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=guarded,
+        waits: list = []
+        if guarded.monitor is not None:
+            guarded.monitor.end_step = _timed(guarded.monitor.end_step, waits)
+        runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=guarded, waits=waits,
                           bare=[], gated=[], stages={s: [] for s in ("semantic", "generator", "instability", "kinematic")})
     prompts = ["walk forward", "squat down", "dance with the arms", "stand still"]
     any_gate = next(iter(runs.values()))["gate"]
@@ -154,6 +157,8 @@ def main() -> None:
             t2 = time.perf_counter()
             if i < 20:  # warm-up (first calls pick the Stage 2 method, fill caches)
                 continue
+            if i == 20:
+                run["waits"].clear()
             run["bare"].append((t1 - t0) * 1e3)
             run["gated"].append((t2 - t1) * 1e3)
             for s in run["stages"]:
@@ -182,6 +187,8 @@ def main() -> None:
                 if s == "instability" and SETUPS[name][1] == "process":
                     note = " (from the probe to the reading, overlapping the rest)"
                 print(row(f"  stage: {s}{note}", xs))
+        if run["waits"]:
+            print(row("  Stage 2 on the critical path: closing the probe (waiting for the reading)", run["waits"]))
         print(row("gated step (total)", gated, bare))
         print(row("added by the Gate", np.asarray(gated) - np.asarray(bare)))
         print()
@@ -189,6 +196,17 @@ def main() -> None:
         close = getattr(run["guarded"].monitor, "close", None)
         if close is not None:
             close()
+
+
+def _timed(fn, out: list):
+    """``fn`` recording its wall time per call (ms) into ``out``."""
+    def timed(*a, **kw):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **kw)
+        finally:
+            out.append((time.perf_counter() - t0) * 1e3)
+    return timed
 
 
 def estimate(args) -> None:
