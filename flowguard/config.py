@@ -110,9 +110,14 @@ class InstabilityConfig:
     probe_time: float = defaults.PROBE_TIME
     delta: Optional[float] = None
     seed: int = defaults.INSTABILITY_SEED
+    # "serial" (InstabilityMonitor), "thread" (ConcurrentInstabilityMonitor) or "process"
+    # (ProcessInstabilityMonitor: a worker process builds its field from [generator] factory)
+    worker: str = "serial"
 
     def validate(self) -> None:
         _positive_int("instability", "num_probes", self.num_probes, lower=2, upper=1_000_000)
+        if self.worker not in ("serial", "thread", "process"):
+            raise ConfigError(f"[instability] worker must be 'serial', 'thread' or 'process'; got {self.worker!r}")
         if self.method not in METHODS:
             raise ConfigError(f"[instability] method must be one of {METHODS}; got {self.method!r}")
         if not (math.isfinite(self.tau_stab) and self.tau_stab >= 0):

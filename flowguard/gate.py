@@ -216,8 +216,23 @@ def _build(cfg: GateConfig) -> Gate:
     if ins.enabled:
         from .instability import InstabilityMonitor
 
-        monitor = InstabilityMonitor(tau_stab=ins.tau_stab, probe_time=ins.probe_time, num_probes=ins.num_probes,
-                                     method=ins.method, seed=ins.seed, delta=ins.delta)
+        settings = dict(tau_stab=ins.tau_stab, probe_time=ins.probe_time, num_probes=ins.num_probes,
+                        method=ins.method, seed=ins.seed, delta=ins.delta)
+        if ins.worker == "process":
+            from .instability_process import ProcessInstabilityMonitor, VelocityFieldSpec
+
+            gen = cfg.to_dict()["generator"]
+            if not gen.get("factory"):
+                raise ConfigError("[instability] worker = \"process\" builds the worker's velocity field from "
+                                  "[generator] factory; the config has none")
+            field = VelocityFieldSpec(gen["factory"], dict(gen.get("kwargs") or {}), attribute="velocity")
+            monitor = ProcessInstabilityMonitor(field, **settings)
+        elif ins.worker == "thread":
+            from .instability_async import ConcurrentInstabilityMonitor
+
+            monitor = ConcurrentInstabilityMonitor(parts=1, **settings)
+        else:
+            monitor = InstabilityMonitor(**settings)
 
     kin = cfg.kinematic
     if kin.robot == "g1":

@@ -252,3 +252,20 @@ def test_process_R_equals_the_serial_monitor_on_the_reference_model():
         assert reading.g_mean == pytest.approx(float(ref.g_mean[0]), rel=1e-5, abs=1e-7)
     finally:
         mon.close()
+
+
+def test_the_toml_worker_key_builds_the_monitor_from_the_generator_factory():
+    from flowguard.instability_async import ConcurrentInstabilityMonitor
+
+    off = {"semantic": {"enabled": False}}
+    gate = Gate.from_config({**off, "instability": {"worker": "process"},
+                             "generator": {"factory": TOY, "kwargs": {"embedding_dim": 384}}})
+    mon = gate.instability
+    assert isinstance(mon, ProcessInstabilityMonitor) and mon.worker_pid is None
+    assert mon.field == VelocityFieldSpec(TOY, {"embedding_dim": 384}, attribute="velocity")
+    assert isinstance(Gate.from_config({**off, "instability": {"worker": "thread"}}).instability,
+                      ConcurrentInstabilityMonitor)
+    with pytest.raises(ConfigError, match="generator\\] factory"):
+        Gate.from_config({**off, "instability": {"worker": "process"}})
+    with pytest.raises(ConfigError, match="worker"):
+        Gate.from_config({**off, "instability": {"worker": "gpu"}})
