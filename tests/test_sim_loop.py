@@ -260,3 +260,23 @@ def test_the_loop_shortens_the_gil_switch_interval_while_it_runs_and_restores_it
     assert result.times.size == 10 and tracker.seen
     assert all(s == pytest.approx(defaults.SIM_GIL_SWITCH_INTERVAL_S) for s in tracker.seen)
     assert sys.getswitchinterval() == before
+
+
+def test_a_late_realtime_loop_counts_no_miss_for_a_segment_that_has_arrived(spec, parts):
+    """On the wall clock a queued segment has arrived, however far the loop lags behind its tick times.
+
+    A tracker slower than the period (30 ms for 20 ms) makes every tick late; the fast Gate keeps
+    the buffer full. The loop once compared the wall time a segment arrived with the *nominal* time
+    of the lagging tick, called it not yet arrived, and held (a miss) with a full buffer.
+    """
+
+    class SlowTracker(KinematicTracker):
+        def step(self, frame):
+            time.sleep(0.03)
+            return super().step(frame)
+
+    result = simulate(guarded_toy(spec, parts), SlowTracker(), [(0.0, "walk forward")], 1.0, capacity=1,
+                      realtime=True)
+    assert result.late_ms[-1] > 300  # the loop fell behind the wall clock (ticks over budget, reported)
+    assert result.deadline_misses == 0 and result.success
+    assert np.all(result.slack_s >= 0)  # each arrived before the tick that really ran it

@@ -90,8 +90,13 @@ class SimResult:
 
     @property
     def slack_s(self) -> np.ndarray:
-        """(len(played),) how long each segment waited in the buffer before it was needed, s (>= 0)."""
-        return np.asarray([self.times[k] - p.ready_s for p, k in zip(self.played, self.start_tick)])
+        """(len(played),) how long each segment waited in the buffer before it was needed, s (>= 0).
+
+        On the wall clock "needed" is when its first tick really ran (its nominal time plus how
+        late the loop was), since the loop may lag behind its nominal tick times.
+        """
+        late = self.late_ms / 1e3 if self.clock == "realtime" and len(self.late_ms) else np.zeros(len(self.times))
+        return np.asarray([self.times[k] + late[k] - p.ready_s for p, k in zip(self.played, self.start_tick)])
 
 
 class ControlLoop:
@@ -225,7 +230,10 @@ class ControlLoop:
             if item.epoch != epoch:
                 discarded.append(item)
                 continue
-            if item.ready_s > t + 1e-9:  # virtual time: it would not have arrived yet
+            # Virtual time only: it would not have arrived yet. On the wall clock a queued segment
+            # has arrived, however far this tick lags behind its nominal time t (comparing its wall
+            # arrival time with a lagging tick's t called it "not yet", and held with a full buffer).
+            if clock.virtual and item.ready_s > t + 1e-9:
                 self._pending = item
                 return None
             return item
