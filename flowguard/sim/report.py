@@ -77,6 +77,9 @@ def summary(result: SimResult, *, info: Optional[dict] = None) -> dict:
             "ticks_over_budget": int(np.sum(margin < 0)),
         },
         "late_ticks": int(np.sum(result.late_ms > 0.5)) if result.clock == "realtime" else None,
+        # how far behind the wall clock each tick started (real time only): a loop whose ticks overrun
+        # the period falls behind, which the margin shows per tick and this shows accumulated
+        "tick_late_ms": percentiles(result.late_ms) if result.clock == "realtime" and result.late_ms.size else None,
         "buffer_slack_ms": {
             "min": _f(slack.min()) if slack.size else None,
             "p50": _f(np.median(slack)) if slack.size else None,
