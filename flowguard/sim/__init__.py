@@ -1,7 +1,8 @@
 """The gated generator in a closed loop: asynchronous generation ahead of a 50 Hz controller.
 
-``flowguard demo --sim`` runs here. A :class:`~flowguard.sim.producer.GateProducer` thread
-steps the Gate and fills a bounded buffer of approved segments; the
+``flowguard demo --sim`` runs here. A :class:`~flowguard.sim.producer_process.ProcessGateProducer`
+(its own process, the default) or a :class:`~flowguard.sim.producer.GateProducer` thread steps the
+Gate and fills a bounded buffer of approved segments; the
 :class:`~flowguard.sim.loop.ControlLoop` takes one frame per 20 ms of simulated time
 and hands it to a tracker (given by import string, like the generator); when the
 buffer runs dry it plays a :class:`~flowguard.sim.hold.DecelerationHold` and counts
@@ -21,6 +22,8 @@ _LAZY = {
     "VirtualClock": "flowguard.sim.clock",
     "GateProducer": "flowguard.sim.producer",
     "PlannedSegment": "flowguard.sim.producer",
+    "ProcessGateProducer": "flowguard.sim.producer_process",
+    "GuardedFactory": "flowguard.sim.producer_process",
     "DecelerationHold": "flowguard.sim.hold",
     "load_tracker": "flowguard.sim.tracking",
     "RenderBackendError": "flowguard.sim.errors",
