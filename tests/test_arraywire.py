@@ -1,0 +1,52 @@
+"""flowguard.arraywire: array messages between processes, exact round trips, no pickle."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import torch
+
+from flowguard import arraywire
+from flowguard.errors import InputValidationError
+
+
+def test_round_trip_is_exact_in_dtype_shape_type_and_value():
+    rng = np.random.default_rng(0)
+    tree = {"z": torch.randn(2, 3, dtype=torch.float64), "u": 0.25, "n": 7, "ok": True, "none": None,
+            "nan": float("nan"), "inf": float("-inf"), "s": "walk",
+            "cond": {"hist": torch.randn(1, 2, 56), "cfg": (np.float32(1.5), [np.arange(3, dtype=np.int16)])},
+            "probes": [rng.standard_normal((8, 64)), np.zeros((0, 4), np.float32)], "mask": np.array([True, False])}
+    header, back = arraywire.decode(arraywire.encode({"kind": "probe", "step": 3}, tree))
+    assert header == {"kind": "probe", "step": 3}
+    assert isinstance(back["z"], torch.Tensor) and back["z"].dtype == torch.float64
+    assert torch.equal(back["z"], tree["z"]) and torch.equal(back["cond"]["hist"], tree["cond"]["hist"])
+    assert back["u"] == 0.25 and back["n"] == 7 and back["ok"] is True and back["none"] is None and back["s"] == "walk"
+    assert np.isnan(back["nan"]) and back["inf"] == float("-inf")
+    assert isinstance(back["cond"]["cfg"], tuple) and back["cond"]["cfg"][0] == 1.5
+    np.testing.assert_array_equal(back["cond"]["cfg"][1][0], tree["cond"]["cfg"][1][0])
+    assert back["cond"]["cfg"][1][0].dtype == np.int16
+    np.testing.assert_array_equal(back["probes"][0], tree["probes"][0])
+    assert back["probes"][1].shape == (0, 4) and back["mask"].dtype == bool
+    back["probes"][0][0, 0] = 1.0  # private, writable arrays
+
+
+def test_what_cannot_cross_is_refused():
+    with pytest.raises(InputValidationError, match="cannot send"):
+        arraywire.encode({}, {"x": object()})
+    with pytest.raises(InputValidationError, match="numeric"):
+        arraywire.encode({}, np.array(["a"], dtype=object))
+    with pytest.raises(InputValidationError, match="str keys"):
+        arraywire.encode({}, {1: 2})
+
+
+def test_a_truncated_or_forged_message_is_a_typed_error_never_an_object():
+    buf = arraywire.encode({"kind": "item"}, {"a": np.arange(10.0)})
+    for bad in (buf[:2], buf[:10], buf[:-8]):
+        with pytest.raises(InputValidationError):
+            arraywire.decode(bad)
+    meta = json.dumps({"header": {}, "tree": {"a": 0}, "arrays": [["|O", [1], 0, 8]]}).encode()
+    with pytest.raises(InputValidationError, match="array table"):  # an object dtype would need pickle
+        arraywire.decode(struct.pack("<I", len(meta)) + meta + b"\0" * 8)
