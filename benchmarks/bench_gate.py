@@ -139,6 +139,7 @@ def main() -> None:
         if guarded.monitor is not None:
             guarded.monitor.end_step = _timed(guarded.monitor.end_step, waits)
         runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=guarded, waits=waits,
+                          cpu_bare=[], cpu_gated=[],
                           bare=[], gated=[], stages={s: [] for s in ("semantic", "generator", "instability", "kinematic")})
     prompts = ["walk forward", "squat down", "dance with the arms", "stand still"]
     any_gate = next(iter(runs.values()))["gate"]
@@ -150,16 +151,18 @@ def main() -> None:
             torch.set_num_threads(run["threads"])
             generator, guarded = run["generator"], run["guarded"]
             history = guarded.state.history.tail(int(generator.history_frames))
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             generator.sample(history, embeddings[prompt], seed=i)
-            t1 = time.perf_counter()
+            c1, t1 = time.process_time(), time.perf_counter()
             d = guarded.step(prompt)
-            t2 = time.perf_counter()
+            c2, t2 = time.process_time(), time.perf_counter()
             if i < 20:  # warm-up (first calls pick the Stage 2 method, fill caches)
                 continue
             if i == 20:
                 run["waits"].clear()
             run["bare"].append((t1 - t0) * 1e3)
+            run["cpu_bare"].append((c1 - c0) * 1e3)
+            run["cpu_gated"].append((c2 - c1) * 1e3)
             run["gated"].append((t2 - t1) * 1e3)
             for s in run["stages"]:
                 if s in d.stages and d.stages[s].status not in ("disabled", "skipped"):
@@ -191,6 +194,14 @@ def main() -> None:
             print(row("  Stage 2 on the critical path: closing the probe (waiting for the reading)", run["waits"]))
         print(row("gated step (total)", gated, bare))
         print(row("added by the Gate", np.asarray(gated) - np.asarray(bare)))
+        # CPU time of this process (all its threads; a Stage 2 worker *process* is not in it): what
+        # the generator's core spends per step, whatever the machine's load does to wall time
+        print(row("this process's CPU per bare step", run["cpu_bare"]))
+        print(row("this process's CPU per gated step", run["cpu_gated"], run["cpu_bare"]))
+        chunks = getattr(run["guarded"].monitor, "chunks", None)
+        if chunks:
+            print(f"\nprobe chunks evaluated by the worker process: {chunks['worker']}, by the caller "
+                  f"(the worker had not claimed them yet, or was busy): {chunks['here']}")
         print()
     for run in runs.values():
         close = getattr(run["guarded"].monitor, "close", None)

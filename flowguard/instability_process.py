@@ -366,6 +366,7 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
         self._watch = FieldWatch()
         self._field_ok: Optional[str] = None  # None: not verified for the watched field; "" ok; else why not
         self._local: Dict[tuple, DirectionalSensitivity] = {}
+        self.chunks = {"worker": 0, "here": 0}  # chunks evaluated by the worker / in this process (bench)
         self._extra = dict(field=field, parts=parts, timeout_ms=timeout_ms, startup_timeout_s=startup_timeout_s,
                            start_method=start_method)
         super().__init__(None, tau_stab, probe_time, num_probes, method, seed, **kwargs)
@@ -503,6 +504,9 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
                                     f"{self.timeout_ms:.1f} ms after the generator returned", latency, job.token)
         latency = 1e3 * (time.perf_counter() - job.t0)
         ordered = [results[k] for k in range(self.parts)]
+        mine = len(results) - (len(worker.results) if job.remote else 0)
+        self.chunks["here"] += mine
+        self.chunks["worker"] += self.parts - mine
         for r in ordered:
             if r.get("error"):
                 return self._failed(job.uval, str(r["error"]), latency, job.token)
