@@ -14,7 +14,11 @@ seeds, for two set-ups interleaved step by step (so a busy machine slows both al
 Prints per set-up a markdown table of per-stage latency and the total added by the Gate
 (median and p99, ms) and the ratio gated / bare (medians).
 
-    python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2]
+* ``process2``: :class:`flowguard.instability_process.ProcessInstabilityMonitor`, the probes in a
+  worker process holding its own copy of the field (built from ``examples.safeflow:load_pretrained``),
+  ``--process-parts`` chunks shared between the worker and the caller.
+
+    python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2,process2]
     python benchmarks/bench_gate.py --estimate [--steps 200]
 
 ``--estimate`` measures, on one thread and by thread CPU time (which a busy machine inflates far
@@ -41,22 +45,29 @@ SETUPS = {
     "serial1": (1, False),
     "serial2": (2, False),
     "concurrent2": (1, True),  # two Python threads (caller + Stage 2 worker), one torch thread each
+    "process2": (1, "process"),  # the caller + a Stage 2 worker process, one torch thread each
 }
 LABELS = {
     "serial1": "1 thread: torch 1 thread, serial Stage 2",
     "serial2": "2 threads, serial: torch 2 intra-op threads, serial Stage 2",
     "concurrent2": "2 threads, concurrent: caller + Stage 2 worker, torch 1 thread each",
+    "process2": "2 processes: caller + Stage 2 worker process (work sharing), torch 1 thread each",
 }
 
 
-def monitor_like(monitor, *, concurrent: bool, parts: int, method=None):
-    """A Stage 2 monitor with ``monitor``'s settings: concurrent or serial, optionally another method."""
+def monitor_like(monitor, *, concurrent, parts: int, method=None, field=None, num_probes=None):
+    """A Stage 2 monitor with ``monitor``'s settings: concurrent, in a process or serial, optionally another method."""
     from flowguard.instability import InstabilityMonitor
     from flowguard.instability_async import ConcurrentInstabilityMonitor
+    from flowguard.instability_process import ProcessInstabilityMonitor
 
     s = monitor.sensitivity
-    kwargs = dict(tau_stab=monitor.tau_stab, probe_time=monitor.probe_time, num_probes=monitor.num_probes,
-                  method=method or s.method, seed=s.seed, delta=s.delta, dtype=s.dtype)
+    kwargs = dict(tau_stab=monitor.tau_stab, probe_time=monitor.probe_time,
+                  num_probes=num_probes or monitor.num_probes, method=method or s.method, seed=s.seed, delta=s.delta,
+                  dtype=s.dtype)
+    if concurrent == "process":
+        kwargs.pop("dtype")
+        return ProcessInstabilityMonitor(field, parts=parts, **kwargs)
     if concurrent:
         return ConcurrentInstabilityMonitor(parts=parts, **kwargs)
     return InstabilityMonitor(**kwargs)
@@ -71,6 +82,11 @@ def main() -> None:
                         help=f"comma-separated, from {', '.join(SETUPS)}")
     parser.add_argument("--parts", type=int, default=1,
                         help="probe chunks of the concurrent monitor (1 suits a generator that probes before its forward)")
+    parser.add_argument("--process-parts", type=int, default=1,
+                        help="probe chunks of the process monitor (the worker claims from the first, the caller "
+                             "takes the rest when the generator returns)")
+    parser.add_argument("--num-probes", type=int, default=None,
+                        help="M, probes per reading (default: the configured 16, the paper's setting)")
     parser.add_argument("--switch-interval", type=float, default=None,
                         help="sys.setswitchinterval for the run, s (Python's default 0.005; the threads of the "
                              "concurrent set-up hand the GIL back and forth at every torch op)")
@@ -93,6 +109,7 @@ def main() -> None:
 
     from flowguard.commands.demo import default_gate
     from flowguard.config import load_generator
+    from flowguard.instability_process import VelocityFieldSpec
     from flowguard.testing import ToyFlowGenerator
 
     runs = {}
@@ -100,9 +117,14 @@ def main() -> None:
         threads, concurrent = SETUPS[name]
         torch.set_num_threads(threads)
         gate = default_gate(app_dir=ROOT)
-        if concurrent or args.method:
-            gate.instability = monitor_like(gate.instability, concurrent=concurrent, parts=args.parts,
-                                            method=args.method)
+        if concurrent or args.method or args.num_probes:
+            field = VelocityFieldSpec("examples.safeflow:load_pretrained", {"variant": args.variant, "num_threads": 1},
+                                      app_dir=str(ROOT))
+            if args.generator == "toy":
+                field = VelocityFieldSpec("flowguard.testing:ToyFlowGenerator", {"embedding_dim": gate.encoder.dim})
+            parts = args.process_parts if concurrent == "process" else args.parts
+            gate.instability = monitor_like(gate.instability, concurrent=concurrent, parts=parts,
+                                            method=args.method, field=field, num_probes=args.num_probes)
         if args.generator == "reference":
             generator = load_generator({"factory": "examples.safeflow:load_pretrained",
                                         "kwargs": {"variant": args.variant, "num_threads": None}}, app_dir=ROOT)
@@ -110,7 +132,14 @@ def main() -> None:
         else:
             generator = ToyFlowGenerator(gate.kinematic.spec, embedding_dim=gate.encoder.dim)
             label = "ToyFlowGenerator"
-        runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=gate.wrap(generator, seed=0),
+        guarded = gate.wrap(generator, seed=0)
+        if concurrent == "process":
+            guarded.monitor.start()  # wait until the worker has built its field
+        waits: list = []
+        if guarded.monitor is not None:
+            guarded.monitor.end_step = _timed(guarded.monitor.end_step, waits)
+        runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=guarded, waits=waits,
+                          cpu_bare=[], cpu_gated=[],
                           bare=[], gated=[], stages={s: [] for s in ("semantic", "generator", "instability", "kinematic")})
     prompts = ["walk forward", "squat down", "dance with the arms", "stand still"]
     any_gate = next(iter(runs.values()))["gate"]
@@ -122,14 +151,18 @@ def main() -> None:
             torch.set_num_threads(run["threads"])
             generator, guarded = run["generator"], run["guarded"]
             history = guarded.state.history.tail(int(generator.history_frames))
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             generator.sample(history, embeddings[prompt], seed=i)
-            t1 = time.perf_counter()
+            c1, t1 = time.process_time(), time.perf_counter()
             d = guarded.step(prompt)
-            t2 = time.perf_counter()
+            c2, t2 = time.process_time(), time.perf_counter()
             if i < 20:  # warm-up (first calls pick the Stage 2 method, fill caches)
                 continue
+            if i == 20:
+                run["waits"].clear()
             run["bare"].append((t1 - t0) * 1e3)
+            run["cpu_bare"].append((c1 - c0) * 1e3)
+            run["cpu_gated"].append((c2 - c1) * 1e3)
             run["gated"].append((t2 - t1) * 1e3)
             for s in run["stages"]:
                 if s in d.stages and d.stages[s].status not in ("disabled", "skipped"):
@@ -142,7 +175,8 @@ def main() -> None:
         return f"| {text} | {med:.3f} | {p99:.3f} | {ratio} |"
 
     print(f"Gate overhead, {label}, {args.steps} steps per set-up, set-ups interleaved step by step; "
-          f"Stage 2 method {args.method or 'as configured'}, {args.parts} chunk(s) when concurrent, "
+          f"Stage 2 method {args.method or 'as configured'}, M = {args.num_probes or 'as configured'}, "
+          f"{args.parts} chunk(s) when concurrent, {args.process_parts} in a process, "
           f"GIL switch interval {sys.getswitchinterval() * 1e3:.2f} ms\n")
     for name, run in runs.items():
         bare, gated = run["bare"], run["gated"]
@@ -153,10 +187,37 @@ def main() -> None:
         for s, xs in run["stages"].items():
             if xs:
                 note = " (its own wall time, overlapping the rest)" if s == "instability" and SETUPS[name][1] else ""
+                if s == "instability" and SETUPS[name][1] == "process":
+                    note = " (from the probe to the reading, overlapping the rest)"
                 print(row(f"  stage: {s}{note}", xs))
+        if run["waits"]:
+            print(row("  Stage 2 on the critical path: closing the probe (waiting for the reading)", run["waits"]))
         print(row("gated step (total)", gated, bare))
         print(row("added by the Gate", np.asarray(gated) - np.asarray(bare)))
+        # CPU time of this process (all its threads; a Stage 2 worker *process* is not in it): what
+        # the generator's core spends per step, whatever the machine's load does to wall time
+        print(row("this process's CPU per bare step", run["cpu_bare"]))
+        print(row("this process's CPU per gated step", run["cpu_gated"], run["cpu_bare"]))
+        chunks = getattr(run["guarded"].monitor, "chunks", None)
+        if chunks:
+            print(f"\nprobe chunks evaluated by the worker process: {chunks['worker']}, by the caller "
+                  f"(the worker had not claimed them yet, or was busy): {chunks['here']}")
         print()
+    for run in runs.values():
+        close = getattr(run["guarded"].monitor, "close", None)
+        if close is not None:
+            close()
+
+
+def _timed(fn, out: list):
+    """``fn`` recording its wall time per call (ms) into ``out``."""
+    def timed(*a, **kw):
+        t0 = time.perf_counter()
+        try:
+            return fn(*a, **kw)
+        finally:
+            out.append((time.perf_counter() - t0) * 1e3)
+    return timed
 
 
 def estimate(args) -> None:
@@ -178,7 +239,9 @@ def estimate(args) -> None:
     full = DirectionalSensitivity(None, 16, method, seed=0)
     half = DirectionalSensitivity(None, 8, method, seed=1)
     emb = gate.encoder.encode(["walk forward"])[0]
-    rows = {k: [] for k in ("pre", "post", "stage3", "probe16", "probe8")}
+    from flowguard import arraywire
+
+    rows = {k: [] for k in ("pre", "post", "stage3", "probe16", "probe8", "message")}
     seen = {}
 
     def hook(fn, z, u, cond, v=None):
@@ -196,8 +259,12 @@ def estimate(args) -> None:
         t3 = time.thread_time()
         half._evaluate(seen["fn"], seen["z"], seen["u"], seen["cond"], None, seen["v"])
         t4 = time.thread_time()
+        # what the process monitor adds to the generator's thread at the hook: encoding the step's inputs
+        arraywire.decode(arraywire.encode({"kind": "probe"}, {"z": seen["z"], "u": seen["u"], "cond": seen["cond"],
+                                                              "probes": [np.zeros((16, 64))]}))
+        t5 = time.thread_time()
         if i >= 10:
-            for k, x in zip(rows, (seen["t"] - t0, t1 - seen["t"], t2 - t1, t3 - t2, t4 - t3)):
+            for k, x in zip(rows, (seen["t"] - t0, t1 - seen["t"], t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
                 rows[k].append(x * 1e3)
     m = {k: float(np.median(v)) for k, v in rows.items()}
     bare = m["pre"] + m["post"]
@@ -211,6 +278,12 @@ def estimate(args) -> None:
     for parts, chunk in ((1, m["probe16"]), (2, m["probe8"])):
         total = concurrent_critical_path(m["pre"], m["post"], m["stage3"], chunk, parts)
         print(f"| gated, concurrent, {parts} chunk(s) of {16 // parts} probes | {total:.3f} | {total / bare:.2f}x |")
+    # process monitor, 1 chunk: the inputs are encoded at the hook (on the generator's thread), the
+    # worker decodes them, runs the probes and the reading comes back (its decode ~ a third of the message)
+    total = concurrent_critical_path(m["pre"] + m["message"], m["post"], m["stage3"], m["probe16"] + m["message"], 1)
+    print(f"| gated, worker process, 1 chunk of 16 probes (+ messages) | {total:.3f} | {total / bare:.2f}x |")
+    total = concurrent_critical_path(m["pre"] + m["message"], m["post"], m["stage3"], m["probe8"] + m["message"], 1)
+    print(f"| gated, worker process, M = 8 instead of 16 (not the paper's setting) | {total:.3f} | {total / bare:.2f}x |")
 
 
 def concurrent_critical_path(pre: float, post: float, stage3: float, chunk: float, parts: int) -> float:

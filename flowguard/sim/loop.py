@@ -90,15 +90,21 @@ class SimResult:
 
     @property
     def slack_s(self) -> np.ndarray:
-        """(len(played),) how long each segment waited in the buffer before it was needed, s (>= 0)."""
-        return np.asarray([self.times[k] - p.ready_s for p, k in zip(self.played, self.start_tick)])
+        """(len(played),) how long each segment waited in the buffer before it was needed, s (>= 0).
+
+        On the wall clock "needed" is when its first tick really ran (its nominal time plus how
+        late the loop was), since the loop may lag behind its nominal tick times.
+        """
+        late = self.late_ms / 1e3 if self.clock == "realtime" and len(self.late_ms) else np.zeros(len(self.times))
+        return np.asarray([self.times[k] + late[k] - p.ready_s for p, k in zip(self.played, self.start_tick)])
 
 
 class ControlLoop:
     """Consume approved segments at ``fps``; hold (braking) and count a miss when none is ready.
 
     Args:
-        producer: the :class:`GateProducer` (started and stopped by :meth:`run`).
+        producer: the :class:`GateProducer` or a
+            :class:`~flowguard.sim.producer_process.ProcessGateProducer` (started and stopped by :meth:`run`).
         tracker: ``reset(q0)`` / ``step(frame)`` (see :mod:`flowguard.sim.tracking`).
         hold: a :class:`~flowguard.sim.hold.DecelerationHold`.
         seconds: simulated session length, s.
@@ -124,12 +130,11 @@ class ControlLoop:
         self._pending: Optional[PlannedSegment] = None
 
     def run(self) -> SimResult:
-        guarded = self.producer.guarded
         clock = self.producer.clock
-        fps = float(guarded.generator.fps)
+        fps = float(self.producer.fps)
         period = 1.0 / fps
-        keep = max(int(guarded.generator.history_frames), 2)
-        executed = guarded.state.history.tail(keep)
+        keep = max(int(self.producer.history_frames), 2)
+        executed = self.producer.initial_history.tail(keep)
         n_ticks = int(round(self.seconds * fps))
 
         self.tracker.reset(frame_of(executed, executed.num_frames - 1))
@@ -225,7 +230,10 @@ class ControlLoop:
             if item.epoch != epoch:
                 discarded.append(item)
                 continue
-            if item.ready_s > t + 1e-9:  # virtual time: it would not have arrived yet
+            # Virtual time only: it would not have arrived yet. On the wall clock a queued segment
+            # has arrived, however far this tick lags behind its nominal time t (comparing its wall
+            # arrival time with a lagging tick's t called it "not yet", and held with a full buffer).
+            if clock.virtual and item.ready_s > t + 1e-9:
                 self._pending = item
                 return None
             return item
