@@ -68,9 +68,9 @@ def jump_reference(apex: float = APEX, crouch: float = CROUCH, tuck: float = 0.3
     return frames, 51
 
 
-def _run(flight: str, record=None):
-    frames, _ = jump_reference()
-    tr = Tracker(flight=flight)
+def _run(flight: str, record=None, frames=None, **options):
+    frames = jump_reference()[0] if frames is None else frames
+    tr = Tracker(flight=flight, **options)
     tr.reset(frames[0])
     tr.set_preview(frames)
     if record is not None:
@@ -165,3 +165,75 @@ def test_eval_clips_takes_the_flight_mode_and_rejects_an_unknown_one(tmp_path, c
     # a known mode passes the option check and stops only at the (empty) motions folder
     assert main(["--option", "flight=jump", "--motions", str(tmp_path / "missing")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_foot_force_sensor_reads_the_robot_weight():
+    # The touchdown sensor (MuJoCo contact normal forces per foot): standing at rest, the
+    # two feet carry the whole weight (oracle: Pinocchio's total mass) and each a good part of it.
+    frames, _ = jump_reference()
+    tr = Tracker(flight="jump")
+    tr.reset(frames[0])
+    for f in frames[:10]:
+        tr.step(f)
+    mass = sum(i.mass for i in tr.pin_model.inertias)
+    forces = tr._foot_forces()
+    assert forces.min() > 0.3 * mass * GRAVITY
+    np.testing.assert_allclose(forces.sum(), mass * GRAVITY, rtol=0.05)
+
+
+def _arm_swing_reference():
+    """The synthetic jump with both arms swung forward-up by 1.2 rad through the push (frames 40-50).
+
+    An arm swing puts pitch momentum into the reference's push; a robot that copies it
+    leaves the floor pitching."""
+    frames, air = jump_reference()
+    idx = {n: i for i, n in enumerate(sim.joint_names())}
+    out = []
+    for t, f in enumerate(frames):
+        f = f.copy()
+        s = float(np.clip((t - 40) / 10, 0.0, 1.0))
+        for side in ("left", "right"):
+            f[7 + idx[f"{side}_shoulder_pitch_joint"]] -= 1.2 * (0.5 - 0.5 * np.cos(np.pi * s))
+        out.append(f)
+    return out, air
+
+
+def _takeoff_tilt_momentum(**options) -> float:
+    """|L_xy| (N m s) of the robot at its first airborne QP tick on the arm-swing jump."""
+    import pinocchio as pin
+
+    record = []
+    frames, _ = _arm_swing_reference()
+    tr, states = _run("jump", record, frames=frames, **options)
+    assert record, "the robot never took off"
+    q, v, _, _ = record[0]
+    d = tr.pin_model.createData()
+    return float(np.linalg.norm(pin.computeCentroidalMomentum(tr.pin_model, d, q, v).angular[:2]))
+
+
+def test_level_takeoff_leaves_the_floor_without_roll_or_pitch_momentum():
+    # Roll/pitch momentum cannot change in the air: what the push leaves with, the robot
+    # tumbles with. The level takeoff (W_ANG_LEVEL on the roll/pitch rows) must remove the
+    # arm swing's pitch momentum that the v5 push (weight 200) lets through (0.45 N m s measured).
+    level = _takeoff_tilt_momentum(level_takeoff=True)
+    assert level < 0.15  # N m s (0.07 measured)
+    assert _takeoff_tilt_momentum() > 3 * level
+
+
+def test_landing_on_the_takeoff_stance_centres_the_feet_under_the_com():
+    # land_on_takeoff: in the robot's flight the feet targets keep the takeoff stance's spread
+    # but are centred under the CoM (plus the capture offset c_dot / omega once falling).
+    import pinocchio as pin
+
+    record = []
+    tr, states = _run("jump", record, land_on_takeoff=True, level_takeoff=True)
+    assert record and not any(s.fallen for s in states)
+    q, v, target, _ = record[0]
+    d = tr.pin_model.createData()
+    c = pin.centerOfMass(tr.pin_model, d, q, v)
+    dc = d.vcom[0]
+    mid = target.foot_pos[:, :2].mean(axis=0)
+    expect = c[:2] if dc[2] >= 0.0 else None
+    assert expect is not None  # the first airborne tick is still rising
+    np.testing.assert_allclose(mid, expect, atol=1e-9)
+    assert all(np.allclose(R[:, 2], [0.0, 0.0, 1.0]) for R in target.foot_rot)  # flat feet

@@ -176,7 +176,7 @@ class WholeBodyQP:
         if target.dL is not None:
             # Rate of the centroidal angular momentum (N m): Ag_ang a + dAg_ang v = dL.
             pin.computeCentroidalMapTimeVariation(m, d, q, v)
-            task(d.Ag[3:], target.dL - d.dAg[3:] @ v, g.w_ang)
+            task(d.Ag[3:], target.dL - d.dAg[3:] @ v, g.w_ang if target.w_ang is None else target.w_ang)
 
         # Pelvis and torso orientation: tracking the torso too lets the hips carry the
         # trunk instead of the weak (35 N m) waist roll/pitch motors.
@@ -313,6 +313,7 @@ class Target:
         w_com_z: weight of the vertical CoM task (None: ``Gains.w_com_z``).
         dL: (3,) desired rate of the centroidal angular momentum (N m), tracked with
             ``Gains.w_ang``; None: no angular-momentum task.
+        w_ang: (3,) per-axis weights of the ``dL`` task (None: ``Gains.w_ang`` on all three).
 
     With no foot in contact the QP is a ballistic flight: no contact force, so its
     floating-base rows make the centroidal momentum change by gravity only, and the CoM
@@ -333,3 +334,4 @@ class Target:
     com_acc: np.ndarray | None = None
     w_com_z: float | None = None
     dL: np.ndarray | None = None
+    w_ang: np.ndarray | None = None

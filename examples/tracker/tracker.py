@@ -48,6 +48,7 @@ K_PUSH = 10.0  # 1/s, CoM velocity gain of the takeoff push
 K_MOMENTUM = 10.0  # 1/s, centroidal angular-momentum gain of the takeoff push
 TAKEOFF_MIN_VZ = 0.25  # m/s, slower upward CoM at the reference takeoff: the jump is given up (v4 hold)
 MAX_TAKEOFF_VXY = 0.8  # m/s, horizontal takeoff speed asked at most (asap_jump_forward_level5's arc needs 2.4)
+MAX_TAKEOFF_VXY_LEVEL = 0.3  # m/s, the same with level_takeoff (a shorter flight needs less; less sideways push, less roll)
 MAX_TAKEOFF_VZ = 1.6  # m/s, vertical takeoff speed asked at most (a 13 cm CoM rise)
 PEAK_DROP = 0.05  # m/s, a pushing CoM this much slower than its peak upward speed takes off
 LEAVE_TIMEOUT = 5  # frames: feet released for takeoff that never left the floor count as landed
@@ -55,6 +56,8 @@ LAND_FRAMES = 8  # frames (0.16 s) of landing impedance after a touchdown
 KP_LAND, KD_LAND = 40.0, 25.0  # 1/s^2, 1/s: CoM height PD of the landing (damping ratio ~2)
 LANDING_CAPTURE = 1.0  # fraction of the capture-point offset c_dot / omega the landing feet are moved by
 AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off the floor
+W_ANG_LEVEL = 5000.0  # weight of the roll/pitch angular-momentum rate in the takeoff push (v6; v5: Gains.w_ang 200)
+TOUCHDOWN_FORCE = 50.0  # N, normal force on a foot (MuJoCo contacts) that ends the robot's flight
 
 
 @dataclass(frozen=True)
@@ -121,7 +124,7 @@ class Tracker:
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
                  landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False,
-                 flight: str = "hold"):
+                 flight: str = "hold", level_takeoff: bool = False, land_on_takeoff: bool = False):
         import mujoco
         import pinocchio as pin
 
@@ -141,6 +144,8 @@ class Tracker:
         self.landing_blend = bool(landing_blend)
         self.hold_centred = bool(hold_centred)
         self.pivot_cancel = bool(pivot_cancel)
+        self.level_takeoff = bool(level_takeoff)
+        self.land_on_takeoff = bool(land_on_takeoff)
         self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
@@ -185,6 +190,7 @@ class Tracker:
         self.frame = -1
         self.prev_ref = None
         self.offset_xy = None
+        self.last_offset = np.zeros(2)  # m, the offset before the last re-anchoring
         self.swing_cmd = [None, None]
         self.tau_ff = np.zeros(29)
         self.plan = None
@@ -269,11 +275,15 @@ class Tracker:
                 # also pitches the body (asap_jump_forward_level5 took off at 1 m/s with
                 # -2.3 N m s of pitch momentum and landed on its face).
                 vxy = np.linalg.norm(v0[:2])
-                if vxy > MAX_TAKEOFF_VXY:
-                    v0[:2] *= MAX_TAKEOFF_VXY / vxy
+                cap = MAX_TAKEOFF_VXY_LEVEL if self.level_takeoff else MAX_TAKEOFF_VXY
+                if vxy > cap:
+                    v0[:2] *= cap / vxy
                 v0[2] = min(v0[2], MAX_TAKEOFF_VZ)
                 L0 = ang[air:td].mean(axis=0) if len(ang) else np.zeros(3)
-                jumps.append({"air": air, "td": td, "land": t, "v0": v0, "L0": L0})
+                stance = air - 1
+                while stance > 0 and not fut["contact"][stance].any():
+                    stance -= 1
+                jumps.append({"air": air, "td": td, "land": t, "v0": v0, "L0": L0, "stance": max(stance, 0)})
             if not in_flight:
                 start = None if not sched.in_flight else start
         return jumps
@@ -433,7 +443,7 @@ class Tracker:
                 return None
             J.update(phase="air", since=t)
         if J["phase"] == "air":
-            if t < j["land"] and self._com_state()[1][2] < 0.0:
+            if t < j["land"] and (self.land_on_takeoff or self._com_state()[1][2] < 0.0):
                 held = self._landing_info(j)  # falling: legs prepare the landing pose
                 return held, held
             return info, prev
@@ -449,12 +459,23 @@ class Tracker:
         c = self.pin.centerOfMass(self.pin_model, self.qp.data, q, v).copy()
         return c, self.qp.data.vcom[0].copy()
 
+    def _landing_pose(self, j) -> int:
+        """Reference frame the robot flies and lands in: its takeoff stance (v6) or the reference's landing (v5)."""
+        return j["stance"] if self.land_on_takeoff else j["land"]
+
     def _landing_info(self, j) -> dict:
-        """The reference's landing frame (re-anchored like every frame), at rest, both feet in stance."""
+        """The landing pose (re-anchored like every frame), at rest, both feet in stance.
+
+        v6 (``land_on_takeoff``): the reference's last frame with a foot down before the
+        flight, the stance v4 holds through the flight; the robot flies with its legs in it
+        (feet flat, placed relative to the CoM) and lands back into it, so the pose it lands
+        in is one it stood in a moment before. v5: the reference's landing frame, which the
+        robot, with a shorter flight than the reference's, reached tilted and mid-motion.
+        """
         saved = self.prev_ref
         self.prev_ref = None
         try:
-            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(self.future["frames"][j["land"]], self.yaw_offset)))
+            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(self.future["frames"][self._landing_pose(j)], self.yaw_offset)))
         finally:
             self.prev_ref = saved
         info["contact"] = np.ones(2, bool)
@@ -468,7 +489,7 @@ class Tracker:
         """
         self.anchor_pending = False
         j = self.jump["j"] if self.jump is not None else None
-        qpos = self.future["frames"][j["land"]] if (j is not None and self.frame + 1 < j["land"]) else qpos_ref
+        qpos = self.future["frames"][self._landing_pose(j)] if (j is not None and self.frame + 1 < j["land"]) else qpos_ref
         pin, m, d = self.pin, self.pin_model, self.qp.data
         pin.framesForwardKinematics(m, d, sim.mj_to_pin_q(self.mj_data.qpos))
         act = mean_yaw([yaw_of(d.oMf[fid].rotation) for fid in self.foot_ids])
@@ -519,6 +540,21 @@ class Tracker:
         dL = K_MOMENTUM * (L_des - L)
         return ddc, dL
 
+    def _foot_forces(self) -> np.ndarray:
+        """Normal contact force (2,) N on the left/right foot from MuJoCo's contacts."""
+        mj, m, d = self.mujoco, self.mj_model, self.mj_data
+        if not hasattr(self, "_foot_bodies"):
+            self._foot_bodies = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, n) for n in sim.FOOT_FRAMES]
+        out = np.zeros(2)
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            for k, b in enumerate(self._foot_bodies):
+                if b in (m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]):
+                    mj.mj_contactForce(m, d, i, f6)
+                    out[k] += abs(f6[0])  # the contact frame's first axis is the normal
+        return out
+
     def _land_law(self, q, v, com_t, pts, active) -> np.ndarray:
         """Landing impedance: CoM acceleration (3,) m/s^2.
 
@@ -545,6 +581,11 @@ class Tracker:
         pin, m, d = self.pin, self.pin_model, self.qp.data
         J = self.jump
         on_ground = low < ACT_CONTACT_HEIGHT
+        if self.land_on_takeoff and J["left"] and not on_ground.any():
+            # Touchdown from the contact forces too: a foot that lands on an edge or a
+            # corner may already carry the body while its lowest sole point reads above
+            # ACT_CONTACT_HEIGHT for a few ms.
+            on_ground = self._foot_forces() > TOUCHDOWN_FORCE
         if not on_ground.any():
             J["left"] = True
         if (J["left"] and on_ground.any()) or (not J["left"] and self.frame - J["since"] >= LEAVE_TIMEOUT):
@@ -560,6 +601,12 @@ class Tracker:
         dpsi = wrap(yaw_of(R_pelvis) - yaw_of(R_ref))
         Rz = pin.rpy.rpyToMatrix(0.0, 0.0, dpsi)
         foot_pos = np.array([c + Rz @ (f.translation - info["com"]) for f in info["feet"]])
+        if self.land_on_takeoff:
+            # Feet centred under the CoM (their spread and heights relative to the CoM kept):
+            # the takeoff stance's CoM is already moving off its feet (asap_jump_degree_level2
+            # landed with the CoM 10 cm beside both feet and toppled sideways).
+            mid = np.mean([f.translation for f in info["feet"]], axis=0)
+            foot_pos[:, :2] = c[:2] + np.array([(Rz @ (f.translation - mid))[:2] for f in info["feet"]])
         if dc[2] < 0.0:
             # Falling: the feet go under the capture point of the landing, c + c_dot / omega,
             # so that the robot lands with its horizontal momentum capturable by the stance.
@@ -709,9 +756,14 @@ class Tracker:
                 step = want - self.offset_xy
                 cap = OFFSET_RATE * self.qp_every * sim.PHYSICS_DT
                 self.offset_xy = self.offset_xy + step * min(1.0, cap / max(np.linalg.norm(step), 1e-12))
-        if self.offset_xy is None:
-            self.offset_xy = np.zeros(2)
-        off = np.array([*self.offset_xy, 0.0])
+        # No foot on the floor (a foot bouncing off at touchdown): this tick's targets use the
+        # last offset, and the offset stays unset so the first stance snaps it. Setting it to
+        # zero made it crawl back at OFFSET_RATE after a landing, the CoM target 5-10 cm off.
+        if self.offset_xy is not None:
+            self.last_offset = self.offset_xy
+        elif not self.land_on_takeoff:
+            self.offset_xy = np.zeros(2)  # v5 and v4 (where no foot leaves the floor before a fall)
+        off = np.array([*(self.offset_xy if self.offset_xy is not None else self.last_offset), 0.0])
         q_t = info["q"].copy()
         q_t[7:] = prev["q"][7:] + u * (info["q"][7:] - prev["q"][7:])
         com = prev["com"] + u * (info["com"] - prev["com"]) + off
@@ -740,7 +792,7 @@ class Tracker:
             # target outside the support again.
             vcom_t[:2] = 0.0
         com_acc = None
-        w_com_z, dL = None, None
+        w_com_z, dL, w_ang = None, None, None
         if contact.any():
             com_acc = self._dcm_law(q, v, com, vcom_t, pts, active)
             phase = self.jump["phase"] if self.jump is not None else None
@@ -753,9 +805,15 @@ class Tracker:
                 self.jump["vz_max"] = max(self.jump.get("vz_max", 0.0), vz)
                 if vz >= TAKEOFF_MIN_VZ and vz < self.jump["vz_max"] - PEAK_DROP:
                     self.jump.update(phase="air", since=self.frame)
+                    if self.land_on_takeoff:  # fly in the takeoff stance from this tick on
+                        info = prev = self._landing_info(self.jump["j"])
                     return self._target(q, v, prev, info, u)
                 com_acc, dL = self._push_law(q, v, u)
                 w_com_z = self.qp.gains.w_com
+                if self.level_takeoff:
+                    # Roll/pitch momentum cannot be removed in the air (v5 took off with
+                    # 1.5-2.2 N m s, weight 200, and tumbled 0.2-0.7 rad before landing).
+                    w_ang = np.array([W_ANG_LEVEL, W_ANG_LEVEL, self.qp.gains.w_ang])
             elif phase == "land" and self.jump["land_frames"] < LAND_FRAMES:
                 com_acc = self._land_law(q, v, com, pts, active)
                 w_com_z = self.qp.gains.w_com
@@ -793,7 +851,7 @@ class Tracker:
             torso_rot=_limit_lean(info["torso_rot"], MAX_TORSO_LEAN),
             foot_pos=foot_pos, foot_rot=foot_rot,
             foot_vel=foot_vel, contact=contact, points=active, com_acc=com_acc,
-            w_com_z=w_com_z, dL=dL,
+            w_com_z=w_com_z, dL=dL, w_ang=w_ang,
         )
         return target, contact
 
