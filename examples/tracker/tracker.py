@@ -57,6 +57,8 @@ KP_LAND, KD_LAND = 40.0, 25.0  # 1/s^2, 1/s: CoM height PD of the landing (dampi
 LANDING_CAPTURE = 1.0  # fraction of the capture-point offset c_dot / omega the landing feet are moved by
 AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off the floor
 W_ANG_LEVEL = 5000.0  # weight of the roll/pitch angular-momentum rate in the takeoff push (v6; v5: Gains.w_ang 200)
+HOVER_SPEED = 0.5  # m/s, a contact foot hovering above the floor after a landing is put down at this speed
+HOVER_PRESS = 0.01  # m, and toward this far below the floor
 TOUCHDOWN_FORCE = 50.0  # N, normal force on a foot (MuJoCo contacts) that ends the robot's flight
 
 
@@ -773,6 +775,17 @@ class Tracker:
         if deficit > 0.0:
             com[2] += deficit
             vcom_t[2] = max(vcom_t[2], 0.0)  # the clamped target does not descend
+        hover = np.zeros(2, bool)
+        if self.land_on_takeoff and self.flight == "jump":
+            # A contact foot with no sole corner on the floor (a landing foot 6-15 mm up) may
+            # carry no force, yet its contact row froze it there: after a one-foot touchdown
+            # asap_jump_degree_level1 stood on one foot with the other hovering 8 mm up for
+            # 20 frames while its capture point ran off. Such a foot is put down, straight
+            # and flat, as long as the other foot bears the weight.
+            hover = contact & ~touching.reshape(2, 4).any(axis=1)
+            if not (contact & ~hover).any():
+                hover[:] = False
+            contact = contact & ~hover
         active = touching & np.repeat(contact, 4)
         if contact.any() and not active.any():
             active = np.repeat(contact, 4)
@@ -833,7 +846,13 @@ class Tracker:
         foot_vel = info["vfeet"].copy()
         dt = self.qp_every * sim.PHYSICS_DT
         for k in range(2):
-            if contact[k]:
+            if hover[k]:
+                # Down at HOVER_SPEED onto a target just below the floor: a PD to the floor
+                # alone took 10 frames for 8 mm while the capture point ran off the other foot.
+                foot_pos[k] = np.array([*act_feet[k].translation[:2], floor_z - HOVER_PRESS])
+                foot_rot[k] = pin.rpy.rpyToMatrix(0.0, 0.0, yaw_of(act_feet[k].rotation))
+                foot_vel[k] = np.array([0.0, 0.0, -HOVER_SPEED])
+            if contact[k] or hover[k]:
                 self.swing_cmd[k] = None
                 continue
             # A swing foot starts from where it is and moves toward the reference at most
