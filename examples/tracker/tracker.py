@@ -126,7 +126,8 @@ class Tracker:
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
                  landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False,
-                 flight: str = "hold", level_takeoff: bool = False, land_on_takeoff: bool = False):
+                 flight: str = "hold", level_takeoff: bool = False, land_on_takeoff: bool = False,
+                 hop_in_place: bool = False):
         import mujoco
         import pinocchio as pin
 
@@ -148,6 +149,7 @@ class Tracker:
         self.pivot_cancel = bool(pivot_cancel)
         self.level_takeoff = bool(level_takeoff)
         self.land_on_takeoff = bool(land_on_takeoff)
+        self.hop_in_place = bool(hop_in_place)
         self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
@@ -821,12 +823,20 @@ class Tracker:
                     if self.land_on_takeoff:  # fly in the takeoff stance from this tick on
                         info = prev = self._landing_info(self.jump["j"])
                     return self._target(q, v, prev, info, u)
+                balance_xy = com_acc
                 com_acc, dL = self._push_law(q, v, u)
                 w_com_z = self.qp.gains.w_com
                 if self.level_takeoff:
                     # Roll/pitch momentum cannot be removed in the air (v5 took off with
                     # 1.5-2.2 N m s, weight 200, and tumbled 0.2-0.7 rad before landing).
                     w_ang = np.array([W_ANG_LEVEL, W_ANG_LEVEL, self.qp.gains.w_ang])
+                    if self.hop_in_place:
+                        # A vertical hop: the horizontal CoM keeps the standing capture-point
+                        # law, so the robot leaves from over its feet and lands there. The
+                        # robot's 0.1-0.2 s flights cannot carry the feet to where a
+                        # horizontal takeoff puts the CoM (asap_jump_forward_level1 landed
+                        # with the capture point 18 cm off its feet, flight 5 frames).
+                        com_acc[:2] = balance_xy
             elif phase == "land" and self.jump["land_frames"] < LAND_FRAMES:
                 com_acc = self._land_law(q, v, com, pts, active)
                 w_com_z = self.qp.gains.w_com
