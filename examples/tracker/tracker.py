@@ -54,6 +54,7 @@ PEAK_DROP = 0.05  # m/s, a pushing CoM this much slower than its peak upward spe
 LEAVE_TIMEOUT = 5  # frames: feet released for takeoff that never left the floor count as landed
 LAND_FRAMES = 8  # frames (0.16 s) of landing impedance after a touchdown
 KP_LAND, KD_LAND = 40.0, 25.0  # 1/s^2, 1/s: CoM height PD of the landing (damping ratio ~2)
+LAND_SINK = 0.05  # m, land_on_takeoff: the CoM height target after a touchdown is at most this below the touchdown height
 LANDING_CAPTURE = 1.0  # fraction of the capture-point offset c_dot / omega the landing feet are moved by
 AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off the floor
 W_ANG_LEVEL = 5000.0  # weight of the roll/pitch angular-momentum rate in the takeoff push (v6; v5: Gains.w_ang 200)
@@ -571,7 +572,13 @@ class Tracker:
         dc = d.vcom[0].copy()
         ddc = np.zeros(3)
         ddc[:2] = self._dcm_law(q, v, com_t, np.zeros(3), pts, active)
-        ddc[2] = KP_LAND * (com_t[2] - c[2]) - KD_LAND * dc[2]
+        z_t = com_t[2]
+        if self.land_on_takeoff and "z_td" in self.jump:
+            # CoM height allowance: the landing sinks at most LAND_SINK below the touchdown
+            # height. The takeoff stance of a big jump is the bottom of its crouch
+            # (asap_jump_forward_level5: the pelvis sank to the fall line after the landing).
+            z_t = max(z_t, self.jump["z_td"] - LAND_SINK)
+        ddc[2] = KP_LAND * (z_t - c[2]) - KD_LAND * dc[2]
         return ddc
 
     def _air_target(self, q, v, info, act_feet, low):
@@ -593,7 +600,7 @@ class Tracker:
         if not on_ground.any():
             J["left"] = True
         if (J["left"] and on_ground.any()) or (not J["left"] and self.frame - J["since"] >= LEAVE_TIMEOUT):
-            J.update(phase="land", land_frames=0)
+            J.update(phase="land", land_frames=0, z_td=float(pin.centerOfMass(m, d, q, v)[2]))
             self.anchor_pending = True
             self.offset_xy = None
             self.swing_cmd = [None, None]
@@ -837,7 +844,9 @@ class Tracker:
                         # horizontal takeoff puts the CoM (asap_jump_forward_level1 landed
                         # with the capture point 18 cm off its feet, flight 5 frames).
                         com_acc[:2] = balance_xy
-            elif phase == "land" and self.jump["land_frames"] < LAND_FRAMES:
+            elif phase == "land" and (self.jump["land_frames"] < LAND_FRAMES or self.land_on_takeoff):
+                # land_on_takeoff: the landing impedance holds until the reference lands too
+                # (with the standing z weight, 100, the held crouch sank 15 cm after LAND_FRAMES).
                 com_acc = self._land_law(q, v, com, pts, active)
                 w_com_z = self.qp.gains.w_com
                 # The angular momentum the robot lands with is damped out, not left to the
