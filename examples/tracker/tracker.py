@@ -618,6 +618,9 @@ class Tracker:
             # landed with the CoM 10 cm beside both feet and toppled sideways).
             mid = np.mean([f.translation for f in info["feet"]], axis=0)
             foot_pos[:, :2] = c[:2] + np.array([(Rz @ (f.translation - mid))[:2] for f in info["feet"]])
+            # Both feet at the lower one's height: a one-leg takeoff's stance frame has the
+            # other foot up (asap_Kobe_level1 landed on one foot and held the other up).
+            foot_pos[:, 2] = foot_pos[:, 2].min()
         if dc[2] < 0.0:
             # Falling: the feet go under the capture point of the landing, c + c_dot / omega,
             # so that the robot lands with its horizontal momentum capturable by the stance.
