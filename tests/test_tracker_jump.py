@@ -141,7 +141,7 @@ def test_preview_takeoff_velocity_is_the_ballistic_one():
         s = min(max(t - 10, 0), n_air) / FPS
         z = max(z0, z0 + vz * s - 0.5 * GRAVITY * s * s)
         frames.append(np.concatenate([[vx * s, 0.0, z], [1, 0, 0, 0], base]))
-    tr = Tracker(flight="jump")
+    tr = Tracker(flight="jump", level_takeoff=False)  # the v5 cap (0.8 m/s) leaves vx = 0.4 uncapped
     tr.reset(frames[0])
     tr.set_preview(frames)
     assert len(tr.jumps) == 1
@@ -215,9 +215,9 @@ def test_level_takeoff_leaves_the_floor_without_roll_or_pitch_momentum():
     # Roll/pitch momentum cannot change in the air: what the push leaves with, the robot
     # tumbles with. The level takeoff (W_ANG_LEVEL on the roll/pitch rows) must remove the
     # arm swing's pitch momentum that the v5 push (weight 200) lets through (0.45 N m s measured).
-    level = _takeoff_tilt_momentum(level_takeoff=True)
+    level = _takeoff_tilt_momentum()
     assert level < 0.15  # N m s (0.07 measured)
-    assert _takeoff_tilt_momentum() > 3 * level
+    assert _takeoff_tilt_momentum(level_takeoff=False) > 3 * level
 
 
 def test_landing_on_the_takeoff_stance_centres_the_feet_under_the_com():
@@ -226,7 +226,7 @@ def test_landing_on_the_takeoff_stance_centres_the_feet_under_the_com():
     import pinocchio as pin
 
     record = []
-    tr, states = _run("jump", record, land_on_takeoff=True, level_takeoff=True)
+    tr, states = _run("jump", record)
     assert record and not any(s.fallen for s in states)
     q, v, target, _ = record[0]
     d = tr.pin_model.createData()

@@ -112,6 +112,16 @@ class Tracker:
             damping ratio ~2, horizontal capture point to rest) and the reference is re-anchored
             on the landing feet. A robot whose CoM is not rising at TAKEOFF_MIN_VZ at the
             takeoff, or without a preview, holds as in ``"hold"``.
+        level_takeoff, land_on_takeoff, hop_in_place: the v6 jump (``flight="jump"`` only; all
+            on by default, all off is v5; README, v6). ``level_takeoff``: the push weighs the
+            roll/pitch angular-momentum rate at W_ANG_LEVEL (v5: 200), so the robot leaves
+            without tumbling momentum, and caps the horizontal takeoff speed at
+            MAX_TAKEOFF_VXY_LEVEL. ``hop_in_place`` (with it): the push's horizontal CoM keeps
+            the standing capture-point law, a vertical hop over the feet. ``land_on_takeoff``:
+            fly and land in the reference's takeoff stance (feet centred under the CoM, level,
+            flat), touchdown also from the MuJoCo contact forces, landing impedance with a CoM
+            height allowance until the reference lands, a contact foot hovering above the floor
+            put down, the reference offset kept through a bounce.
         preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
             capturable; False (default): only once the capture point is inside the stance
             foot (v3). Tried in v4 and left off: it broke walking clips (README).
@@ -127,8 +137,8 @@ class Tracker:
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
                  landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False,
-                 flight: str = "hold", level_takeoff: bool = False, land_on_takeoff: bool = False,
-                 hop_in_place: bool = False):
+                 flight: str = "hold", level_takeoff: bool = True, land_on_takeoff: bool = True,
+                 hop_in_place: bool = True):
         import mujoco
         import pinocchio as pin
 
@@ -775,7 +785,7 @@ class Tracker:
         # zero made it crawl back at OFFSET_RATE after a landing, the CoM target 5-10 cm off.
         if self.offset_xy is not None:
             self.last_offset = self.offset_xy
-        elif not self.land_on_takeoff:
+        elif not (self.land_on_takeoff and self.flight == "jump"):
             self.offset_xy = np.zeros(2)  # v5 and v4 (where no foot leaves the floor before a fall)
         off = np.array([*(self.offset_xy if self.offset_xy is not None else self.last_offset), 0.0])
         q_t = info["q"].copy()
