@@ -33,7 +33,7 @@ QUASI_STATIC = (
 )
 FIELDS = ("clip", "quasi_static", "held_out", "success", "fall_frame", "frames", "e_mpjpe_mm", "e_gmpjpe_mm",
           "e_dof_deg", "torque_saturation_rate", "qp_failures", "flight_frames", "airborne_frames",
-          "ref_airborne_frames", "wall_s", "sim_s")
+          "ref_airborne_frames", "both_airborne_frames", "ref_flights", "flights_followed", "wall_s", "sim_s")
 
 
 def default_motions_dir() -> Path:
@@ -45,14 +45,19 @@ def _one(path: str, options: dict | None = None) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from .heldout import held_out
     from .reference import load_clip
+    import numpy as np
+
     from .tracker import track
 
     name = Path(path).stem
     try:
         res = track(load_clip(path), **(options or {}))
         row = res.summary()
+        followed, flights = res.flights_followed()
+        both = int(np.sum(np.asarray(res.airborne, bool) & np.asarray(res.ref_airborne, bool)))
         row.update(flight_frames=res.flight_frames, airborne_frames=res.airborne_frames,
-                   ref_airborne_frames=res.ref_airborne_frames, sim_s=round(len(res.saturation) * 0.02, 2))
+                   ref_airborne_frames=res.ref_airborne_frames, both_airborne_frames=both,
+                   ref_flights=flights, flights_followed=followed, sim_s=round(len(res.saturation) * 0.02, 2))
     except Exception as e:  # noqa: BLE001 - one bad clip must not stop the table; it is reported
         row = {"success": False, "fall_frame": None, "frames": 0, "error": f"{type(e).__name__}: {e}"}
     row.update(clip=name, quasi_static=name in QUASI_STATIC, held_out=name in held_out())
@@ -87,6 +92,13 @@ def summarize(rows: list[dict]) -> str:
     wall = [float(r["wall_s"]) / float(r["sim_s"]) for r in rows if r.get("wall_s") not in (None, "") and float(r.get("sim_s") or 0) > 0]
     out.append(f"\nclips with torque saturation: {sat}; QP failures (all clips): {fails}; "
                f"wall time per simulated s: median {np.median(wall) if wall else float('nan'):.2f}")
+    if any(r.get("ref_flights") not in (None, "") for r in rows):
+        def total(k):
+            return sum(int(float(r.get(k) or 0)) for r in rows)
+
+        out.append(f"reference flights followed (robot airborne within 3 frames): {total('flights_followed')}/{total('ref_flights')}; "
+                   f"airborne frames: robot {total('airborne_frames')}, reference {total('ref_airborne_frames')}, "
+                   f"both {total('both_airborne_frames')}")
     return "\n".join(out)
 
 

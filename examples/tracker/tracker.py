@@ -57,6 +57,7 @@ KP_LAND, KD_LAND = 40.0, 25.0  # 1/s^2, 1/s: CoM height PD of the landing (dampi
 LAND_SINK = 0.05  # m, land_on_takeoff: the CoM height target after a touchdown is at most this below the touchdown height
 LANDING_CAPTURE = 1.0  # fraction of the capture-point offset c_dot / omega the landing feet are moved by
 AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off the floor
+FOLLOW_SLACK = 3  # frames: a robot airborne this close to a reference flight follows it (TrackResult.flights_followed)
 W_ANG_LEVEL = 5000.0  # weight of the roll/pitch angular-momentum rate in the takeoff push (v6; v5: Gains.w_ang 200)
 HOVER_SPEED = 0.5  # m/s, a contact foot hovering above the floor after a landing is put down at this speed
 HOVER_PRESS = 0.01  # m, and toward this far below the floor
@@ -1082,6 +1083,30 @@ class TrackResult:
     @property
     def ref_airborne_frames(self) -> int:
         return int(np.sum(self.ref_airborne)) if self.ref_airborne is not None else 0
+
+    def flights_followed(self, slack: int = FOLLOW_SLACK) -> tuple[int, int]:
+        """(reference flights the robot followed, reference flights) over the executed frames.
+
+        A reference flight is a run of frames with both reference soles >= REF_CONTACT_HEIGHT
+        up; the robot follows it when it is airborne (both feet > AIRBORNE_HEIGHT up) on at
+        least one frame from ``slack`` frames before the run to ``slack`` frames after it.
+        """
+        if self.airborne is None or self.ref_airborne is None:
+            return 0, 0
+        ref, air = np.asarray(self.ref_airborne, bool), np.asarray(self.airborne, bool)
+        followed = total = 0
+        t = 0
+        while t < len(ref):
+            if not ref[t]:
+                t += 1
+                continue
+            end = t
+            while end < len(ref) and ref[end]:
+                end += 1
+            total += 1
+            followed += bool(air[max(0, t - slack): end + slack].any())
+            t = end
+        return followed, total
 
     @property
     def success(self) -> bool:
