@@ -237,3 +237,18 @@ def test_landing_on_the_takeoff_stance_centres_the_feet_under_the_com():
     assert expect is not None  # the first airborne tick is still rising
     np.testing.assert_allclose(mid, expect, atol=1e-9)
     assert all(np.allclose(R[:, 2], [0.0, 0.0, 1.0]) for R in target.foot_rot)  # flat feet
+
+
+def test_flights_followed_counts_reference_flights_the_robot_was_airborne_in():
+    from examples.tracker.tracker import TrackResult
+
+    ref = np.zeros(40, bool)
+    ref[5:10] = ref[20:25] = ref[35:38] = True  # three reference flights
+    air = np.zeros(40, bool)
+    air[12] = True  # 2 frames after the first flight ends: followed (slack 3)
+    air[30] = True  # 5 frames after the second: not followed
+    air[33] = True  # 2 frames before the third: followed
+    res = TrackResult(None, {}, {}, np.zeros(40), np.zeros((40, 2), bool), np.zeros(40, bool), 0, 0.0, air, ref)
+    assert res.flights_followed() == (2, 3)
+    assert res.flights_followed(slack=0) == (0, 3)
+    assert TrackResult(None, {}, {}, np.zeros(3), None, None, 0, 0.0).flights_followed() == (0, 0)
