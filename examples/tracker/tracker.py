@@ -54,6 +54,8 @@ PEAK_DROP = 0.05  # m/s, a pushing CoM this much slower than its peak upward spe
 LEAVE_TIMEOUT = 5  # frames: feet released for takeoff that never left the floor count as landed
 LAND_FRAMES = 8  # frames (0.16 s) of landing impedance after a touchdown
 KP_LAND, KD_LAND = 40.0, 25.0  # 1/s^2, 1/s: CoM height PD of the landing (damping ratio ~2)
+LEG_PD_SOFT = 0.1  # scale of the leg joints' PD gains in the robot's flight and the first SOFT_FRAMES after touchdown
+SOFT_FRAMES = 2  # frames
 LAND_SINK = 0.05  # m, land_on_takeoff: the CoM height target after a touchdown is at most this below the touchdown height
 LANDING_CAPTURE = 1.0  # fraction of the capture-point offset c_dot / omega the landing feet are moved by
 AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off the floor
@@ -139,7 +141,7 @@ class Tracker:
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
                  landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False,
                  flight: str = "hold", level_takeoff: bool = True, land_on_takeoff: bool = True,
-                 hop_in_place: bool = True):
+                 hop_in_place: bool = True, soft_landing: bool = True):
         import mujoco
         import pinocchio as pin
 
@@ -162,12 +164,14 @@ class Tracker:
         self.level_takeoff = bool(level_takeoff)
         self.land_on_takeoff = bool(land_on_takeoff)
         self.hop_in_place = bool(hop_in_place)
+        self.soft_landing = bool(soft_landing)
         self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
         self.pin_model = sim.build_pinocchio()
         self.ref_data = self.pin_model.createData()
         self.qp = WholeBodyQP(self.pin_model, gains)
+        self.leg_soft = np.where(self.qp.upper, 1.0, LEG_PD_SOFT)  # (29,) PD gain scale while soft_landing acts
         self.kp, self.kd = low_level_gains()
         self.tau_lim = sim.effort_limits()
         self.foot_ids = self.qp.foot_ids
@@ -349,7 +353,14 @@ class Tracker:
             t = (s - s0) * sim.PHYSICS_DT
             q_des = q0 + v0 * t + 0.5 * a0 * t * t
             v_des = v0 + a0 * t
-            tau = self.tau_ff + self.kp * (q_des - q[7:]) + self.kd * (v_des - v[6:])
+            kp, kd = self.kp, self.kd
+            if self.soft_landing and self.jump is not None and (
+                    self.jump["phase"] == "air" or (self.jump["phase"] == "land" and self.jump["land_frames"] < SOFT_FRAMES)):
+                # Compliant legs through the touchdown: the impact's joint-velocity jump times
+                # the stiff PD (10 Hz, zeta 2) asked for more than the motors give (torque
+                # clipped at the touchdown frame); the QP's torques carry the landing.
+                kp, kd = kp * self.leg_soft, kd * self.leg_soft
+            tau = self.tau_ff + kp * (q_des - q[7:]) + kd * (v_des - v[6:])
             sat += int(np.sum(np.abs(tau) >= self.tau_lim))
             d.ctrl[:] = np.clip(tau, -self.tau_lim, self.tau_lim)
             self.mujoco.mj_step(m, d)
