@@ -62,6 +62,7 @@ AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off
 FOLLOW_SLACK = 3  # frames: a robot airborne this close to a reference flight follows it (TrackResult.flights_followed)
 W_ANG_LEVEL = 5000.0  # weight of the roll/pitch angular-momentum rate in the takeoff push (v6; v5: Gains.w_ang 200)
 HOVER_SPEED = 0.5  # m/s, a contact foot hovering above the floor after a landing is put down at this speed
+SWING_LAND_HEIGHT = 0.15  # m, after a touchdown a foot up to this high is put straight down (land_on_takeoff)
 HOVER_PRESS = 0.01  # m, and toward this far below the floor
 TOUCHDOWN_FORCE = 50.0  # N, normal force on a foot (MuJoCo contacts) that ends the robot's flight
 
@@ -817,6 +818,11 @@ class Tracker:
             # 20 frames while its capture point ran off. Such a foot is put down, straight
             # and flat, as long as the other foot bears the weight.
             hover = contact & ~touching.reshape(2, 4).any(axis=1)
+            if self.jump is not None and self.jump["phase"] == "land":
+                # Until the reference lands, a foot still in the air after the touchdown
+                # lands where it is, too, instead of swinging toward the held stance
+                # (asap_jump_degree_level5, spinning, stood 25 frames on one foot).
+                hover |= ~touching.reshape(2, 4).any(axis=1) & (low < SWING_LAND_HEIGHT)
             if not (contact & ~hover).any():
                 hover[:] = False
             contact = contact & ~hover
