@@ -63,6 +63,7 @@ FOLLOW_SLACK = 3  # frames: a robot airborne this close to a reference flight fo
 W_ANG_LEVEL = 5000.0  # weight of the roll/pitch angular-momentum rate in the takeoff push (v6; v5: Gains.w_ang 200)
 HOVER_SPEED = 0.5  # m/s, a contact foot hovering above the floor after a landing is put down at this speed
 SWING_LAND_HEIGHT = 0.15  # m, after a touchdown a foot up to this high is put straight down (land_on_takeoff)
+TUCK_HEIGHT = 0.05  # m, land_on_takeoff: feet raised this much relative to the CoM while the robot's CoM rises
 HOVER_PRESS = 0.01  # m, and toward this far below the floor
 TOUCHDOWN_FORCE = 50.0  # N, normal force on a foot (MuJoCo contacts) that ends the robot's flight
 
@@ -644,6 +645,11 @@ class Tracker:
             # Both feet at the lower one's height: a one-leg takeoff's stance frame has the
             # other foot up (asap_Kobe_level1 landed on one foot and held the other up).
             foot_pos[:, 2] = foot_pos[:, 2].min()
+            if dc[2] > 0.0:
+                # Rising: the feet are pulled up by TUCK_HEIGHT so both clear the floor (a toe
+                # left on the floor read as a touchdown after LEAVE_TIMEOUT: asap_jump_degree_level4
+                # rose at 0.8 m/s and was never airborne).
+                foot_pos[:, 2] += TUCK_HEIGHT
         if dc[2] < 0.0:
             # Falling: the feet go under the capture point of the landing, c + c_dot / omega,
             # so that the robot lands with its horizontal momentum capturable by the stance.
