@@ -104,8 +104,9 @@ def test_the_robot_jumps_lands_and_stays_up():
     assert not any(s.fallen for s in states)
     assert all(s.contact.all() for s in states[-20:]) and states[-1].q[2] > 0.7  # landed, standing
     assert sum(s.qp_failures for s in states) == 0
-    # the landing impact saturates the joint PD briefly (the QP's own torques stay within 0.95 effort)
-    assert sum(s.saturation > 0 for s in states) <= 2 and max(s.saturation for s in states) < 0.05
+    # v6 soft_landing: the leg PD is compliant through the touchdown, so no torque sample is clipped
+    # (v5's stiff PD clipped the landing impact; the QP's own torques stay within 0.95 effort)
+    assert all(s.saturation == 0 for s in states)
     assert not any(s.flight for s in states)  # nothing was held
     # the QP's model in the robot's flight: no contact, no force, momentum changes by gravity only
     import pinocchio as pin
@@ -252,3 +253,29 @@ def test_flights_followed_counts_reference_flights_the_robot_was_airborne_in():
     assert res.flights_followed() == (2, 3)
     assert res.flights_followed(slack=0) == (0, 3)
     assert TrackResult(None, {}, {}, np.zeros(3), None, None, 0, 0.0).flights_followed() == (0, 0)
+
+
+def _real_clip(name):
+    import os
+    from pathlib import Path
+
+    motions = Path(os.environ.get("FLOWGUARD_MOTIONS", Path(__file__).resolve().parents[1].parent / "shared" / "motions"))
+    path = motions / f"{name}.npz"
+    if not path.is_file():
+        pytest.skip(f"real clip {path} not found (set FLOWGUARD_MOTIONS)")
+    return R.load_clip(str(path))
+
+
+def test_real_jump_clip_is_jumped_landed_and_held_without_torque_clipping():
+    # asap_jump_forward_level4 (a tuning clip; v5 "jump" fell at frame 153): the v6 jump leaves
+    # the floor in the reference's first flight, lands and stays up, and no torque sample is
+    # clipped. Without the compliant landing the touchdown clips the torque.
+    from examples.tracker.tracker import track
+
+    clip = _real_clip("asap_jump_forward_level4")
+    res = track(clip, flight="jump")
+    assert res.success and res.qp_failures == 0
+    assert res.flights_followed()[0] >= 1 and res.airborne_frames >= 5  # 12 measured
+    assert res.metrics.torque_saturation_rate == 0.0
+    stiff = track(clip, flight="jump", soft_landing=False)
+    assert stiff.metrics.torque_saturation_rate > 0.0
