@@ -117,8 +117,10 @@ class Tracker:
             damping ratio ~2, horizontal capture point to rest) and the reference is re-anchored
             on the landing feet. A robot whose CoM is not rising at TAKEOFF_MIN_VZ at the
             takeoff, or without a preview, holds as in ``"hold"``.
-        level_takeoff, land_on_takeoff, hop_in_place: the v6 jump (``flight="jump"`` only; all
-            on by default, all off is v5; README, v6). ``level_takeoff``: the push weighs the
+        level_takeoff, land_on_takeoff, hop_in_place, soft_landing: the v6 jump (``flight="jump"``
+            only; all on by default, all off is v5; README, v6). ``soft_landing``: the leg joints'
+            PD gains are scaled by LEG_PD_SOFT in the robot's flight and SOFT_FRAMES after the
+            touchdown (the stiff PD clipped the torque at touchdowns). ``level_takeoff``: the push weighs the
             roll/pitch angular-momentum rate at W_ANG_LEVEL (v5: 200), so the robot leaves
             without tumbling momentum, and caps the horizontal takeoff speed at
             MAX_TAKEOFF_VXY_LEVEL. ``hop_in_place`` (with it): the push's horizontal CoM keeps
@@ -126,7 +128,8 @@ class Tracker:
             fly and land in the reference's takeoff stance (feet centred under the CoM, level,
             flat), touchdown also from the MuJoCo contact forces, landing impedance with a CoM
             height allowance until the reference lands, a contact foot hovering above the floor
-            put down, the reference offset kept through a bounce.
+            put down (and, until the reference lands, a foot still up), feet tucked by TUCK_HEIGHT
+            while rising, the reference offset kept through a bounce.
         preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
             capturable; False (default): only once the capture point is inside the stance
             foot (v3). Tried in v4 and left off: it broke walking clips (README).
