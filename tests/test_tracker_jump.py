@@ -68,9 +68,9 @@ def jump_reference(apex: float = APEX, crouch: float = CROUCH, tuck: float = 0.3
     return frames, 51
 
 
-def _run(flight: str, record=None):
-    frames, _ = jump_reference()
-    tr = Tracker(flight=flight)
+def _run(flight: str, record=None, frames=None, **options):
+    frames = jump_reference()[0] if frames is None else frames
+    tr = Tracker(flight=flight, **options)
     tr.reset(frames[0])
     tr.set_preview(frames)
     if record is not None:
@@ -104,8 +104,9 @@ def test_the_robot_jumps_lands_and_stays_up():
     assert not any(s.fallen for s in states)
     assert all(s.contact.all() for s in states[-20:]) and states[-1].q[2] > 0.7  # landed, standing
     assert sum(s.qp_failures for s in states) == 0
-    # the landing impact saturates the joint PD briefly (the QP's own torques stay within 0.95 effort)
-    assert sum(s.saturation > 0 for s in states) <= 2 and max(s.saturation for s in states) < 0.05
+    # v6 soft_landing: the leg PD is compliant through the touchdown, so no torque sample is clipped
+    # (v5's stiff PD clipped the landing impact; the QP's own torques stay within 0.95 effort)
+    assert all(s.saturation == 0 for s in states)
     assert not any(s.flight for s in states)  # nothing was held
     # the QP's model in the robot's flight: no contact, no force, momentum changes by gravity only
     import pinocchio as pin
@@ -141,7 +142,7 @@ def test_preview_takeoff_velocity_is_the_ballistic_one():
         s = min(max(t - 10, 0), n_air) / FPS
         z = max(z0, z0 + vz * s - 0.5 * GRAVITY * s * s)
         frames.append(np.concatenate([[vx * s, 0.0, z], [1, 0, 0, 0], base]))
-    tr = Tracker(flight="jump")
+    tr = Tracker(flight="jump", level_takeoff=False)  # the v5 cap (0.8 m/s) leaves vx = 0.4 uncapped
     tr.reset(frames[0])
     tr.set_preview(frames)
     assert len(tr.jumps) == 1
@@ -165,3 +166,116 @@ def test_eval_clips_takes_the_flight_mode_and_rejects_an_unknown_one(tmp_path, c
     # a known mode passes the option check and stops only at the (empty) motions folder
     assert main(["--option", "flight=jump", "--motions", str(tmp_path / "missing")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_foot_force_sensor_reads_the_robot_weight():
+    # The touchdown sensor (MuJoCo contact normal forces per foot): standing at rest, the
+    # two feet carry the whole weight (oracle: Pinocchio's total mass) and each a good part of it.
+    frames, _ = jump_reference()
+    tr = Tracker(flight="jump")
+    tr.reset(frames[0])
+    for f in frames[:10]:
+        tr.step(f)
+    mass = sum(i.mass for i in tr.pin_model.inertias)
+    forces = tr._foot_forces()
+    assert forces.min() > 0.3 * mass * GRAVITY
+    np.testing.assert_allclose(forces.sum(), mass * GRAVITY, rtol=0.05)
+
+
+def _arm_swing_reference():
+    """The synthetic jump with both arms swung forward-up by 1.2 rad through the push (frames 40-50).
+
+    An arm swing puts pitch momentum into the reference's push; a robot that copies it
+    leaves the floor pitching."""
+    frames, air = jump_reference()
+    idx = {n: i for i, n in enumerate(sim.joint_names())}
+    out = []
+    for t, f in enumerate(frames):
+        f = f.copy()
+        s = float(np.clip((t - 40) / 10, 0.0, 1.0))
+        for side in ("left", "right"):
+            f[7 + idx[f"{side}_shoulder_pitch_joint"]] -= 1.2 * (0.5 - 0.5 * np.cos(np.pi * s))
+        out.append(f)
+    return out, air
+
+
+def _takeoff_tilt_momentum(**options) -> float:
+    """|L_xy| (N m s) of the robot at its first airborne QP tick on the arm-swing jump."""
+    import pinocchio as pin
+
+    record = []
+    frames, _ = _arm_swing_reference()
+    tr, states = _run("jump", record, frames=frames, **options)
+    assert record, "the robot never took off"
+    q, v, _, _ = record[0]
+    d = tr.pin_model.createData()
+    return float(np.linalg.norm(pin.computeCentroidalMomentum(tr.pin_model, d, q, v).angular[:2]))
+
+
+def test_level_takeoff_leaves_the_floor_without_roll_or_pitch_momentum():
+    # Roll/pitch momentum cannot change in the air: what the push leaves with, the robot
+    # tumbles with. The level takeoff (W_ANG_LEVEL on the roll/pitch rows) must remove the
+    # arm swing's pitch momentum that the v5 push (weight 200) lets through (0.45 N m s measured).
+    level = _takeoff_tilt_momentum()
+    assert level < 0.15  # N m s (0.07 measured)
+    assert _takeoff_tilt_momentum(level_takeoff=False) > 3 * level
+
+
+def test_landing_on_the_takeoff_stance_centres_the_feet_under_the_com():
+    # land_on_takeoff: in the robot's flight the feet targets keep the takeoff stance's spread
+    # but are centred under the CoM (plus the capture offset c_dot / omega once falling).
+    import pinocchio as pin
+
+    record = []
+    tr, states = _run("jump", record)
+    assert record and not any(s.fallen for s in states)
+    q, v, target, _ = record[0]
+    d = tr.pin_model.createData()
+    c = pin.centerOfMass(tr.pin_model, d, q, v)
+    dc = d.vcom[0]
+    mid = target.foot_pos[:, :2].mean(axis=0)
+    expect = c[:2] if dc[2] >= 0.0 else None
+    assert expect is not None  # the first airborne tick is still rising
+    np.testing.assert_allclose(mid, expect, atol=1e-9)
+    assert all(np.allclose(R[:, 2], [0.0, 0.0, 1.0]) for R in target.foot_rot)  # flat feet
+
+
+def test_flights_followed_counts_reference_flights_the_robot_was_airborne_in():
+    from examples.tracker.tracker import TrackResult
+
+    ref = np.zeros(40, bool)
+    ref[5:10] = ref[20:25] = ref[35:38] = True  # three reference flights
+    air = np.zeros(40, bool)
+    air[12] = True  # 2 frames after the first flight ends: followed (slack 3)
+    air[30] = True  # 5 frames after the second: not followed
+    air[33] = True  # 2 frames before the third: followed
+    res = TrackResult(None, {}, {}, np.zeros(40), np.zeros((40, 2), bool), np.zeros(40, bool), 0, 0.0, air, ref)
+    assert res.flights_followed() == (2, 3)
+    assert res.flights_followed(slack=0) == (0, 3)
+    assert TrackResult(None, {}, {}, np.zeros(3), None, None, 0, 0.0).flights_followed() == (0, 0)
+
+
+def _real_clip(name):
+    import os
+    from pathlib import Path
+
+    motions = Path(os.environ.get("FLOWGUARD_MOTIONS", Path(__file__).resolve().parents[1].parent / "shared" / "motions"))
+    path = motions / f"{name}.npz"
+    if not path.is_file():
+        pytest.skip(f"real clip {path} not found (set FLOWGUARD_MOTIONS)")
+    return R.load_clip(str(path))
+
+
+def test_real_jump_clip_is_jumped_landed_and_held_without_torque_clipping():
+    # asap_jump_forward_level4 (a tuning clip; v5 "jump" fell at frame 153): the v6 jump leaves
+    # the floor in the reference's first flight, lands and stays up, and no torque sample is
+    # clipped. Without the compliant landing the touchdown clips the torque.
+    from examples.tracker.tracker import track
+
+    clip = _real_clip("asap_jump_forward_level4")
+    res = track(clip, flight="jump")
+    assert res.success and res.qp_failures == 0
+    assert res.flights_followed()[0] >= 1 and res.airborne_frames >= 5  # 12 measured
+    assert res.metrics.torque_saturation_rate == 0.0
+    stiff = track(clip, flight="jump", soft_landing=False)
+    assert stiff.metrics.torque_saturation_rate > 0.0

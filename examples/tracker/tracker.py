@@ -48,13 +48,24 @@ K_PUSH = 10.0  # 1/s, CoM velocity gain of the takeoff push
 K_MOMENTUM = 10.0  # 1/s, centroidal angular-momentum gain of the takeoff push
 TAKEOFF_MIN_VZ = 0.25  # m/s, slower upward CoM at the reference takeoff: the jump is given up (v4 hold)
 MAX_TAKEOFF_VXY = 0.8  # m/s, horizontal takeoff speed asked at most (asap_jump_forward_level5's arc needs 2.4)
+MAX_TAKEOFF_VXY_LEVEL = 0.3  # m/s, the same with level_takeoff (a shorter flight needs less; less sideways push, less roll)
 MAX_TAKEOFF_VZ = 1.6  # m/s, vertical takeoff speed asked at most (a 13 cm CoM rise)
 PEAK_DROP = 0.05  # m/s, a pushing CoM this much slower than its peak upward speed takes off
 LEAVE_TIMEOUT = 5  # frames: feet released for takeoff that never left the floor count as landed
 LAND_FRAMES = 8  # frames (0.16 s) of landing impedance after a touchdown
 KP_LAND, KD_LAND = 40.0, 25.0  # 1/s^2, 1/s: CoM height PD of the landing (damping ratio ~2)
+LEG_PD_SOFT = 0.1  # scale of the leg joints' PD gains in the robot's flight and the first SOFT_FRAMES after touchdown
+SOFT_FRAMES = 8  # frames (LAND_FRAMES; 2 left the second foot's touchdown clipping the torque)
+LAND_SINK = 0.05  # m, land_on_takeoff: the CoM height target after a touchdown is at most this below the touchdown height
 LANDING_CAPTURE = 1.0  # fraction of the capture-point offset c_dot / omega the landing feet are moved by
 AIRBORNE_HEIGHT = 0.01  # m, a foot whose lowest sole point is above this is off the floor
+FOLLOW_SLACK = 3  # frames: a robot airborne this close to a reference flight follows it (TrackResult.flights_followed)
+W_ANG_LEVEL = 5000.0  # weight of the roll/pitch angular-momentum rate in the takeoff push (v6; v5: Gains.w_ang 200)
+HOVER_SPEED = 0.5  # m/s, a contact foot hovering above the floor after a landing is put down at this speed
+SWING_LAND_HEIGHT = 0.15  # m, after a touchdown a foot up to this high is put straight down (land_on_takeoff)
+TUCK_HEIGHT = 0.05  # m, land_on_takeoff: feet raised this much relative to the CoM while the robot's CoM rises
+HOVER_PRESS = 0.01  # m, and toward this far below the floor
+TOUCHDOWN_FORCE = 50.0  # N, normal force on a foot (MuJoCo contacts) that ends the robot's flight
 
 
 @dataclass(frozen=True)
@@ -106,6 +117,19 @@ class Tracker:
             damping ratio ~2, horizontal capture point to rest) and the reference is re-anchored
             on the landing feet. A robot whose CoM is not rising at TAKEOFF_MIN_VZ at the
             takeoff, or without a preview, holds as in ``"hold"``.
+        level_takeoff, land_on_takeoff, hop_in_place, soft_landing: the v6 jump (``flight="jump"``
+            only; all on by default, all off is v5; README, v6). ``soft_landing``: the leg joints'
+            PD gains are scaled by LEG_PD_SOFT in the robot's flight and SOFT_FRAMES after the
+            touchdown (the stiff PD clipped the torque at touchdowns). ``level_takeoff``: the push weighs the
+            roll/pitch angular-momentum rate at W_ANG_LEVEL (v5: 200), so the robot leaves
+            without tumbling momentum, and caps the horizontal takeoff speed at
+            MAX_TAKEOFF_VXY_LEVEL. ``hop_in_place`` (with it): the push's horizontal CoM keeps
+            the standing capture-point law, a vertical hop over the feet. ``land_on_takeoff``:
+            fly and land in the reference's takeoff stance (feet centred under the CoM, level,
+            flat), touchdown also from the MuJoCo contact forces, landing impedance with a CoM
+            height allowance until the reference lands, a contact foot hovering above the floor
+            put down (and, until the reference lands, a foot still up), feet tucked by TUCK_HEIGHT
+            while rising, the reference offset kept through a bounce.
         preview_steps: with a preview (:meth:`set_preview`) let a foot lift as soon as the step is
             capturable; False (default): only once the capture point is inside the stance
             foot (v3). Tried in v4 and left off: it broke walking clips (README).
@@ -121,7 +145,8 @@ class Tracker:
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
                  landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False,
-                 flight: str = "hold"):
+                 flight: str = "hold", level_takeoff: bool = True, land_on_takeoff: bool = True,
+                 hop_in_place: bool = True, soft_landing: bool = True):
         import mujoco
         import pinocchio as pin
 
@@ -141,12 +166,17 @@ class Tracker:
         self.landing_blend = bool(landing_blend)
         self.hold_centred = bool(hold_centred)
         self.pivot_cancel = bool(pivot_cancel)
+        self.level_takeoff = bool(level_takeoff)
+        self.land_on_takeoff = bool(land_on_takeoff)
+        self.hop_in_place = bool(hop_in_place)
+        self.soft_landing = bool(soft_landing)
         self.schedule = FlightSchedule()
         self.mj_model = sim.build_mujoco()
         self.mj_data = mujoco.MjData(self.mj_model)
         self.pin_model = sim.build_pinocchio()
         self.ref_data = self.pin_model.createData()
         self.qp = WholeBodyQP(self.pin_model, gains)
+        self.leg_soft = np.where(self.qp.upper, 1.0, LEG_PD_SOFT)  # (29,) PD gain scale while soft_landing acts
         self.kp, self.kd = low_level_gains()
         self.tau_lim = sim.effort_limits()
         self.foot_ids = self.qp.foot_ids
@@ -185,6 +215,7 @@ class Tracker:
         self.frame = -1
         self.prev_ref = None
         self.offset_xy = None
+        self.last_offset = np.zeros(2)  # m, the offset before the last re-anchoring
         self.swing_cmd = [None, None]
         self.tau_ff = np.zeros(29)
         self.plan = None
@@ -269,11 +300,15 @@ class Tracker:
                 # also pitches the body (asap_jump_forward_level5 took off at 1 m/s with
                 # -2.3 N m s of pitch momentum and landed on its face).
                 vxy = np.linalg.norm(v0[:2])
-                if vxy > MAX_TAKEOFF_VXY:
-                    v0[:2] *= MAX_TAKEOFF_VXY / vxy
+                cap = MAX_TAKEOFF_VXY_LEVEL if self.level_takeoff else MAX_TAKEOFF_VXY
+                if vxy > cap:
+                    v0[:2] *= cap / vxy
                 v0[2] = min(v0[2], MAX_TAKEOFF_VZ)
                 L0 = ang[air:td].mean(axis=0) if len(ang) else np.zeros(3)
-                jumps.append({"air": air, "td": td, "land": t, "v0": v0, "L0": L0})
+                stance = air - 1
+                while stance > 0 and not fut["contact"][stance].any():
+                    stance -= 1
+                jumps.append({"air": air, "td": td, "land": t, "v0": v0, "L0": L0, "stance": max(stance, 0)})
             if not in_flight:
                 start = None if not sched.in_flight else start
         return jumps
@@ -323,7 +358,14 @@ class Tracker:
             t = (s - s0) * sim.PHYSICS_DT
             q_des = q0 + v0 * t + 0.5 * a0 * t * t
             v_des = v0 + a0 * t
-            tau = self.tau_ff + self.kp * (q_des - q[7:]) + self.kd * (v_des - v[6:])
+            kp, kd = self.kp, self.kd
+            if self.soft_landing and self.jump is not None and (
+                    self.jump["phase"] == "air" or (self.jump["phase"] == "land" and self.jump["land_frames"] < SOFT_FRAMES)):
+                # Compliant legs through the touchdown: the impact's joint-velocity jump times
+                # the stiff PD (10 Hz, zeta 2) asked for more than the motors give (torque
+                # clipped at the touchdown frame); the QP's torques carry the landing.
+                kp, kd = kp * self.leg_soft, kd * self.leg_soft
+            tau = self.tau_ff + kp * (q_des - q[7:]) + kd * (v_des - v[6:])
             sat += int(np.sum(np.abs(tau) >= self.tau_lim))
             d.ctrl[:] = np.clip(tau, -self.tau_lim, self.tau_lim)
             self.mujoco.mj_step(m, d)
@@ -433,7 +475,7 @@ class Tracker:
                 return None
             J.update(phase="air", since=t)
         if J["phase"] == "air":
-            if t < j["land"] and self._com_state()[1][2] < 0.0:
+            if t < j["land"] and (self.land_on_takeoff or self._com_state()[1][2] < 0.0):
                 held = self._landing_info(j)  # falling: legs prepare the landing pose
                 return held, held
             return info, prev
@@ -449,12 +491,23 @@ class Tracker:
         c = self.pin.centerOfMass(self.pin_model, self.qp.data, q, v).copy()
         return c, self.qp.data.vcom[0].copy()
 
+    def _landing_pose(self, j) -> int:
+        """Reference frame the robot flies and lands in: its takeoff stance (v6) or the reference's landing (v5)."""
+        return j["stance"] if self.land_on_takeoff else j["land"]
+
     def _landing_info(self, j) -> dict:
-        """The reference's landing frame (re-anchored like every frame), at rest, both feet in stance."""
+        """The landing pose (re-anchored like every frame), at rest, both feet in stance.
+
+        v6 (``land_on_takeoff``): the reference's last frame with a foot down before the
+        flight, the stance v4 holds through the flight; the robot flies with its legs in it
+        (feet flat, placed relative to the CoM) and lands back into it, so the pose it lands
+        in is one it stood in a moment before. v5: the reference's landing frame, which the
+        robot, with a shorter flight than the reference's, reached tilted and mid-motion.
+        """
         saved = self.prev_ref
         self.prev_ref = None
         try:
-            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(self.future["frames"][j["land"]], self.yaw_offset)))
+            info = self._reference_info(sim.mj_to_pin_q(rotate_frame_z(self.future["frames"][self._landing_pose(j)], self.yaw_offset)))
         finally:
             self.prev_ref = saved
         info["contact"] = np.ones(2, bool)
@@ -468,7 +521,7 @@ class Tracker:
         """
         self.anchor_pending = False
         j = self.jump["j"] if self.jump is not None else None
-        qpos = self.future["frames"][j["land"]] if (j is not None and self.frame + 1 < j["land"]) else qpos_ref
+        qpos = self.future["frames"][self._landing_pose(j)] if (j is not None and self.frame + 1 < j["land"]) else qpos_ref
         pin, m, d = self.pin, self.pin_model, self.qp.data
         pin.framesForwardKinematics(m, d, sim.mj_to_pin_q(self.mj_data.qpos))
         act = mean_yaw([yaw_of(d.oMf[fid].rotation) for fid in self.foot_ids])
@@ -519,6 +572,21 @@ class Tracker:
         dL = K_MOMENTUM * (L_des - L)
         return ddc, dL
 
+    def _foot_forces(self) -> np.ndarray:
+        """Normal contact force (2,) N on the left/right foot from MuJoCo's contacts."""
+        mj, m, d = self.mujoco, self.mj_model, self.mj_data
+        if not hasattr(self, "_foot_bodies"):
+            self._foot_bodies = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, n) for n in sim.FOOT_FRAMES]
+        out = np.zeros(2)
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            for k, b in enumerate(self._foot_bodies):
+                if b in (m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]):
+                    mj.mj_contactForce(m, d, i, f6)
+                    out[k] += abs(f6[0])  # the contact frame's first axis is the normal
+        return out
+
     def _land_law(self, q, v, com_t, pts, active) -> np.ndarray:
         """Landing impedance: CoM acceleration (3,) m/s^2.
 
@@ -531,7 +599,13 @@ class Tracker:
         dc = d.vcom[0].copy()
         ddc = np.zeros(3)
         ddc[:2] = self._dcm_law(q, v, com_t, np.zeros(3), pts, active)
-        ddc[2] = KP_LAND * (com_t[2] - c[2]) - KD_LAND * dc[2]
+        z_t = com_t[2]
+        if self.land_on_takeoff and "z_td" in self.jump:
+            # CoM height allowance: the landing sinks at most LAND_SINK below the touchdown
+            # height. The takeoff stance of a big jump is the bottom of its crouch
+            # (asap_jump_forward_level5: the pelvis sank to the fall line after the landing).
+            z_t = max(z_t, self.jump["z_td"] - LAND_SINK)
+        ddc[2] = KP_LAND * (z_t - c[2]) - KD_LAND * dc[2]
         return ddc
 
     def _air_target(self, q, v, info, act_feet, low):
@@ -545,10 +619,15 @@ class Tracker:
         pin, m, d = self.pin, self.pin_model, self.qp.data
         J = self.jump
         on_ground = low < ACT_CONTACT_HEIGHT
+        if self.land_on_takeoff and J["left"] and not on_ground.any():
+            # Touchdown from the contact forces too: a foot that lands on an edge or a
+            # corner may already carry the body while its lowest sole point reads above
+            # ACT_CONTACT_HEIGHT for a few ms.
+            on_ground = self._foot_forces() > TOUCHDOWN_FORCE
         if not on_ground.any():
             J["left"] = True
         if (J["left"] and on_ground.any()) or (not J["left"] and self.frame - J["since"] >= LEAVE_TIMEOUT):
-            J.update(phase="land", land_frames=0)
+            J.update(phase="land", land_frames=0, z_td=float(pin.centerOfMass(m, d, q, v)[2]))
             self.anchor_pending = True
             self.offset_xy = None
             self.swing_cmd = [None, None]
@@ -560,6 +639,20 @@ class Tracker:
         dpsi = wrap(yaw_of(R_pelvis) - yaw_of(R_ref))
         Rz = pin.rpy.rpyToMatrix(0.0, 0.0, dpsi)
         foot_pos = np.array([c + Rz @ (f.translation - info["com"]) for f in info["feet"]])
+        if self.land_on_takeoff:
+            # Feet centred under the CoM (their spread and heights relative to the CoM kept):
+            # the takeoff stance's CoM is already moving off its feet (asap_jump_degree_level2
+            # landed with the CoM 10 cm beside both feet and toppled sideways).
+            mid = np.mean([f.translation for f in info["feet"]], axis=0)
+            foot_pos[:, :2] = c[:2] + np.array([(Rz @ (f.translation - mid))[:2] for f in info["feet"]])
+            # Both feet at the lower one's height: a one-leg takeoff's stance frame has the
+            # other foot up (asap_Kobe_level1 landed on one foot and held the other up).
+            foot_pos[:, 2] = foot_pos[:, 2].min()
+            if dc[2] > 0.0:
+                # Rising: the feet are pulled up by TUCK_HEIGHT so both clear the floor (a toe
+                # left on the floor read as a touchdown after LEAVE_TIMEOUT: asap_jump_degree_level4
+                # rose at 0.8 m/s and was never airborne).
+                foot_pos[:, 2] += TUCK_HEIGHT
         if dc[2] < 0.0:
             # Falling: the feet go under the capture point of the landing, c + c_dot / omega,
             # so that the robot lands with its horizontal momentum capturable by the stance.
@@ -709,9 +802,14 @@ class Tracker:
                 step = want - self.offset_xy
                 cap = OFFSET_RATE * self.qp_every * sim.PHYSICS_DT
                 self.offset_xy = self.offset_xy + step * min(1.0, cap / max(np.linalg.norm(step), 1e-12))
-        if self.offset_xy is None:
-            self.offset_xy = np.zeros(2)
-        off = np.array([*self.offset_xy, 0.0])
+        # No foot on the floor (a foot bouncing off at touchdown): this tick's targets use the
+        # last offset, and the offset stays unset so the first stance snaps it. Setting it to
+        # zero made it crawl back at OFFSET_RATE after a landing, the CoM target 5-10 cm off.
+        if self.offset_xy is not None:
+            self.last_offset = self.offset_xy
+        elif not (self.land_on_takeoff and self.flight == "jump"):
+            self.offset_xy = np.zeros(2)  # v5 and v4 (where no foot leaves the floor before a fall)
+        off = np.array([*(self.offset_xy if self.offset_xy is not None else self.last_offset), 0.0])
         q_t = info["q"].copy()
         q_t[7:] = prev["q"][7:] + u * (info["q"][7:] - prev["q"][7:])
         com = prev["com"] + u * (info["com"] - prev["com"]) + off
@@ -721,6 +819,22 @@ class Tracker:
         if deficit > 0.0:
             com[2] += deficit
             vcom_t[2] = max(vcom_t[2], 0.0)  # the clamped target does not descend
+        hover = np.zeros(2, bool)
+        if self.land_on_takeoff and self.flight == "jump":
+            # A contact foot with no sole corner on the floor (a landing foot 6-15 mm up) may
+            # carry no force, yet its contact row froze it there: after a one-foot touchdown
+            # asap_jump_degree_level1 stood on one foot with the other hovering 8 mm up for
+            # 20 frames while its capture point ran off. Such a foot is put down, straight
+            # and flat, as long as the other foot bears the weight.
+            hover = contact & ~touching.reshape(2, 4).any(axis=1)
+            if self.jump is not None and self.jump["phase"] == "land":
+                # Until the reference lands, a foot still in the air after the touchdown
+                # lands where it is, too, instead of swinging toward the held stance
+                # (asap_jump_degree_level5, spinning, stood 25 frames on one foot).
+                hover |= ~touching.reshape(2, 4).any(axis=1) & (low < SWING_LAND_HEIGHT)
+            if not (contact & ~hover).any():
+                hover[:] = False
+            contact = contact & ~hover
         active = touching & np.repeat(contact, 4)
         if contact.any() and not active.any():
             active = np.repeat(contact, 4)
@@ -740,7 +854,7 @@ class Tracker:
             # target outside the support again.
             vcom_t[:2] = 0.0
         com_acc = None
-        w_com_z, dL = None, None
+        w_com_z, dL, w_ang = None, None, None
         if contact.any():
             com_acc = self._dcm_law(q, v, com, vcom_t, pts, active)
             phase = self.jump["phase"] if self.jump is not None else None
@@ -753,10 +867,26 @@ class Tracker:
                 self.jump["vz_max"] = max(self.jump.get("vz_max", 0.0), vz)
                 if vz >= TAKEOFF_MIN_VZ and vz < self.jump["vz_max"] - PEAK_DROP:
                     self.jump.update(phase="air", since=self.frame)
+                    if self.land_on_takeoff:  # fly in the takeoff stance from this tick on
+                        info = prev = self._landing_info(self.jump["j"])
                     return self._target(q, v, prev, info, u)
+                balance_xy = com_acc
                 com_acc, dL = self._push_law(q, v, u)
                 w_com_z = self.qp.gains.w_com
-            elif phase == "land" and self.jump["land_frames"] < LAND_FRAMES:
+                if self.level_takeoff:
+                    # Roll/pitch momentum cannot be removed in the air (v5 took off with
+                    # 1.5-2.2 N m s, weight 200, and tumbled 0.2-0.7 rad before landing).
+                    w_ang = np.array([W_ANG_LEVEL, W_ANG_LEVEL, self.qp.gains.w_ang])
+                    if self.hop_in_place:
+                        # A vertical hop: the horizontal CoM keeps the standing capture-point
+                        # law, so the robot leaves from over its feet and lands there. The
+                        # robot's 0.1-0.2 s flights cannot carry the feet to where a
+                        # horizontal takeoff puts the CoM (asap_jump_forward_level1 landed
+                        # with the capture point 18 cm off its feet, flight 5 frames).
+                        com_acc[:2] = balance_xy
+            elif phase == "land" and (self.jump["land_frames"] < LAND_FRAMES or self.land_on_takeoff):
+                # land_on_takeoff: the landing impedance holds until the reference lands too
+                # (with the standing z weight, 100, the held crouch sank 15 cm after LAND_FRAMES).
                 com_acc = self._land_law(q, v, com, pts, active)
                 w_com_z = self.qp.gains.w_com
                 # The angular momentum the robot lands with is damped out, not left to the
@@ -775,7 +905,13 @@ class Tracker:
         foot_vel = info["vfeet"].copy()
         dt = self.qp_every * sim.PHYSICS_DT
         for k in range(2):
-            if contact[k]:
+            if hover[k]:
+                # Down at HOVER_SPEED onto a target just below the floor: a PD to the floor
+                # alone took 10 frames for 8 mm while the capture point ran off the other foot.
+                foot_pos[k] = np.array([*act_feet[k].translation[:2], floor_z - HOVER_PRESS])
+                foot_rot[k] = pin.rpy.rpyToMatrix(0.0, 0.0, yaw_of(act_feet[k].rotation))
+                foot_vel[k] = np.array([0.0, 0.0, -HOVER_SPEED])
+            if contact[k] or hover[k]:
                 self.swing_cmd[k] = None
                 continue
             # A swing foot starts from where it is and moves toward the reference at most
@@ -793,7 +929,7 @@ class Tracker:
             torso_rot=_limit_lean(info["torso_rot"], MAX_TORSO_LEAN),
             foot_pos=foot_pos, foot_rot=foot_rot,
             foot_vel=foot_vel, contact=contact, points=active, com_acc=com_acc,
-            w_com_z=w_com_z, dL=dL,
+            w_com_z=w_com_z, dL=dL, w_ang=w_ang,
         )
         return target, contact
 
@@ -973,6 +1109,30 @@ class TrackResult:
     @property
     def ref_airborne_frames(self) -> int:
         return int(np.sum(self.ref_airborne)) if self.ref_airborne is not None else 0
+
+    def flights_followed(self, slack: int = FOLLOW_SLACK) -> tuple[int, int]:
+        """(reference flights the robot followed, reference flights) over the executed frames.
+
+        A reference flight is a run of frames with both reference soles >= REF_CONTACT_HEIGHT
+        up; the robot follows it when it is airborne (both feet > AIRBORNE_HEIGHT up) on at
+        least one frame from ``slack`` frames before the run to ``slack`` frames after it.
+        """
+        if self.airborne is None or self.ref_airborne is None:
+            return 0, 0
+        ref, air = np.asarray(self.ref_airborne, bool), np.asarray(self.airborne, bool)
+        followed = total = 0
+        t = 0
+        while t < len(ref):
+            if not ref[t]:
+                t += 1
+                continue
+            end = t
+            while end < len(ref) and ref[end]:
+                end += 1
+            total += 1
+            followed += bool(air[max(0, t - slack): end + slack].any())
+            t = end
+        return followed, total
 
     @property
     def success(self) -> bool:
