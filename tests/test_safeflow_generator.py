@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from examples.safeflow import CHECKPOINT, load_pretrained
-from examples.safeflow.guidance import GuidanceConfig, guidance_term, segment_cost
+from examples.safeflow.guidance import GuidanceConfig, PhysicsCost, guidance_term, segment_cost
 from flowguard.errors import InputValidationError
 from flowguard.protocols import MotionGenerator, Segment, has_velocity_field
 
@@ -81,18 +81,54 @@ def test_guided_cost_decreases_along_negative_gradient(gens, emb):
     from examples.safeflow.generator import _LatentDecoder
 
     dec = _LatentDecoder(m)
+    # the paper's cost (smoothness and CoM terms are positive on every segment); the checkpoint's
+    # teacher may use barriers only, which are zero on a safe segment (next test)
+    cost = PhysicsCost(g.kin, GuidanceConfig())
     zz = z.clone().requires_grad_(True)
-    c0 = segment_cost(g.cost, dec, zz, cond, m.feat_mean, m.feat_std)
+    c0 = segment_cost(cost, dec, zz, cond, m.feat_mean, m.feat_std)
     (grad,) = torch.autograd.grad(c0.sum(), zz)
     with torch.no_grad():
-        c1 = segment_cost(g.cost, dec, z - 1e-3 * grad / grad.norm(dim=1, keepdim=True), cond, m.feat_mean, m.feat_std)
+        c1 = segment_cost(cost, dec, z - 1e-3 * grad / grad.norm(dim=1, keepdim=True), cond, m.feat_mean, m.feat_std)
     assert (c1 < c0.detach()).all()
-    term = guidance_term(g.cost, dec, z, 0.5, cond, m.feat_mean, m.feat_std, GuidanceConfig())
+    term = guidance_term(cost, dec, z, 0.5, cond, m.feat_mean, m.feat_std, GuidanceConfig())
     assert term.abs().max() <= GuidanceConfig().clamp + 1e-7
 
 
+def test_barrier_only_cost_is_zero_on_a_safe_segment_and_grows_past_each_limit(gens):
+    """lam_sm = lam_stab = 0: no push on a segment inside every limit (the sign-like clamped step
+    would otherwise damp every motion), a positive cost past the position margin and past the
+    speed and acceleration limits of flowguard's G1 (independent of the URDF parse in fk)."""
+    from flowguard.robot import RobotSpec
+
+    kin = gens["guided"].kin
+    cfg = GuidanceConfig(lam_sm=0.0, lam_stab=0.0, lam_rate=1.0, lam_lim=10.0, lim_margin=0.05, lam_col=0.0)
+    cost = PhysicsCost(kin, cfg)
+    spec = RobotSpec.g1()
+    j = list(kin.joint_names).index("left_knee_joint")
+    sj = list(spec.joint_names).index("left_knee_joint")
+    hi, vmax = float(spec.q_max[sj]), float(spec.v_max[sj])
+    T = 10
+    q = torch.zeros(1, T, 29)
+    q[..., j] = 0.5
+    root = torch.tensor([0.0, 0.0, 0.8]).expand(1, T, 3)
+    rpy = torch.zeros(1, T, 3)
+    assert float(cost(q, root, rpy)) == 0.0
+    inside = q.clone()
+    inside[..., j] = hi - 0.06                       # within the limit and outside the margin
+    assert float(cost(inside, root, rpy)) == 0.0
+    past = q.clone()
+    past[:, 2:, j] = hi - 0.01                       # inside the limit, inside the 0.05 rad margin
+    assert float(cost.terms(past, root, rpy)["lim"]) > 0
+    fast = q.clone()
+    fast[:, :, j] = 0.5 + torch.arange(T) * (0.95 * vmax / 50.0)  # 95 % of the speed limit
+    assert float(cost.terms(fast, root, rpy)["rate"]) > 0
+    slow = q.clone()
+    slow[:, :, j] = 0.5 + torch.arange(T) * (0.5 * vmax / 50.0)
+    assert float(cost.terms(slow, root, rpy)["rate"]) == 0.0
+
+
 def test_joint_limit_cost_is_zero_inside_and_quadratic_outside(gens):
-    cost = gens["guided"].cost
+    cost = PhysicsCost(gens["guided"].kin, GuidanceConfig())  # the paper's barrier, at the limit
     q = torch.zeros(1, 10, 29)
     root = torch.zeros(1, 10, 3)
     root[..., 2] = 0.75
@@ -100,6 +136,8 @@ def test_joint_limit_cost_is_zero_inside_and_quadratic_outside(gens):
     assert float(cost.terms(q, root, rpy)["lim"]) == 0.0
     q[0, 5, 3] = float(cost.q_max[3]) + 0.1  # left knee over its upper limit in one future frame
     assert float(cost.terms(q, root, rpy)["lim"]) == pytest.approx(0.01, rel=1e-4)
+    inset = PhysicsCost(gens["guided"].kin, GuidanceConfig(lim_margin=0.05))  # starts 0.05 rad inside
+    assert float(inset.terms(q, root, rpy)["lim"]) == pytest.approx(0.15 ** 2, rel=1e-4)
 
 
 def test_bad_inputs_raise(gens, emb):

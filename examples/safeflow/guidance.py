@@ -81,6 +81,9 @@ class GuidanceConfig:
     # cost. With ``lam_sm = lam_stab = 0`` the cost is barriers only: zero (no push) on a safe
     # segment, so the clamped sign-like step no longer damps every motion toward holding still.
     lam_rate: float = 0.0
+    # Not in the paper: the position barrier starts this far (rad) inside each joint's range, so
+    # the push acts before the screen's limit is crossed (0 = the paper's barrier at the limit).
+    lim_margin: float = 0.0
     rate_margin: float = 0.9
     fps: float = 50.0
 
@@ -147,7 +150,8 @@ class PhysicsCost(nn.Module):
         """The four costs (B,) each on frames (B, T, 29), (B, T, 3), (B, T, 3); the first
         ``n_hist`` frames enter only the finite differences."""
         qf = q[:, n_hist:]
-        lim = (torch.relu(qf - self.q_max) ** 2 + torch.relu(self.q_min - qf) ** 2).sum((1, 2))
+        mg = self.cfg.lim_margin
+        lim = (torch.relu(qf - (self.q_max - mg)) ** 2 + torch.relu((self.q_min + mg) - qf) ** 2).sum((1, 2))
         R, p = self.kin(q, root, euler_zyx_to_matrix(rpy))
         c = self.kin.com(R, p)  # (B, T, 3)
         centres = self.kin.points(R[:, n_hist:], p[:, n_hist:], self.s_link, self.s_off)

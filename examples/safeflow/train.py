@@ -66,6 +66,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lam-col", type=float, default=GuidanceConfig().lam_col)
     ap.add_argument("--lam-sm", type=float, default=GuidanceConfig().lam_sm, help="teacher guidance: joint smoothness weight")
     ap.add_argument("--lam-stab", type=float, default=GuidanceConfig().lam_stab, help="teacher guidance: CoM stability weight")
+    ap.add_argument("--lam-lim", type=float, default=GuidanceConfig().lam_lim, help="teacher guidance: joint position limit weight")
+    ap.add_argument("--lim-margin", type=float, default=GuidanceConfig().lim_margin,
+                    help="teacher guidance: the position barrier starts this far inside the limits, rad (not in the paper)")
     ap.add_argument("--lam-rate", type=float, default=GuidanceConfig().lam_rate,
                     help="teacher guidance: joint speed/acceleration limit barrier (not in the paper; 0 = off)")
     ap.add_argument("--col-buffer", type=float, default=GuidanceConfig().col_buffer,
@@ -310,7 +313,8 @@ def main(argv=None) -> int:
     # ---- physics-aware reflow --------------------------------------------------------------
     model.eval()
     gcfg = GuidanceConfig(clamp=args.guidance_clamp, lam_col=args.lam_col, col_buffer=args.col_buffer,
-                          lam_sm=args.lam_sm, lam_stab=args.lam_stab, lam_rate=args.lam_rate)
+                          lam_sm=args.lam_sm, lam_stab=args.lam_stab, lam_rate=args.lam_rate,
+                          lam_lim=args.lam_lim, lim_margin=args.lim_margin)
     cost = PhysicsCost(kin, gcfg)
     idx = draw(args.reflow_pairs)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])

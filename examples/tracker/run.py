@@ -27,8 +27,8 @@ def main(argv=None) -> int:
     ap.add_argument("--clip", help="npz clip in the shared/motions layout; omitted: nominal pose")
     ap.add_argument("--seconds", type=float, default=None, help="track only the first S seconds (nominal: default 10)")
     ap.add_argument("--qp-every", type=int, default=2, help="physics steps (2 ms) between QP solves")
-    ap.add_argument("--flight", choices=("hold", "jump"), default="hold",
-                    help="reference flight phases: hold the takeoff stance (v4, default) or jump (v5 option)")
+    ap.add_argument("--flight", choices=("hold", "jump"), default="jump",
+                    help="reference flight phases: jump (v6, default) or hold the takeoff stance (v4)")
     ap.add_argument("--json", action="store_true", help="print one JSON object (default: key=value lines)")
     args = ap.parse_args(argv)
     if args.clip:

@@ -106,8 +106,9 @@ class Tracker:
         flight_hold: handle reference flight phases (``flight``) and re-anchor the reference
             on the robot's feet (heading and position) at landing (v4); False: v3 behaviour
             (the airborne reference is tracked with the feet held down).
-        flight: what the robot does in a reference flight phase. ``"hold"`` (v4, default):
-            it stands on its takeoff stance. ``"jump"`` (v5): it jumps. In the PUSH_FRAMES
+        flight: what the robot does in a reference flight phase. ``"jump"`` (v6, default): it
+            jumps (a short hop in its takeoff stance, README v6). ``"hold"`` (v4): it stands
+            on its takeoff stance. In the PUSH_FRAMES
             before the reference takeoff (known from the preview, :meth:`set_preview`) the
             CoM velocity is driven to the ballistic takeoff velocity of the reference's flight
             and the centroidal angular momentum to the reference's; at the takeoff the feet are
@@ -145,7 +146,7 @@ class Tracker:
     def __init__(self, qp_every: int = 2, gains: Gains | None = None, flight_hold: bool = True,
                  preview_steps: bool = False, lift_penetration: bool = False, pivot_follow: bool = False,
                  landing_blend: bool = False, hold_centred: bool = False, pivot_cancel: bool = False,
-                 flight: str = "hold", level_takeoff: bool = True, land_on_takeoff: bool = True,
+                 flight: str = "jump", level_takeoff: bool = True, land_on_takeoff: bool = True,
                  hop_in_place: bool = True, soft_landing: bool = True):
         import mujoco
         import pinocchio as pin
