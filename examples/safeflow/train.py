@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="a few hundred steps per stage (smoke test)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (1 is faster on a busy machine)")
     ap.add_argument("--vae-steps", type=int, default=2500)
-    ap.add_argument("--flow-steps", type=int, default=4000)
+    ap.add_argument("--flow-steps", type=int, default=5000)
     ap.add_argument("--reflow-pairs", type=int, default=8192)
     ap.add_argument("--reflow-steps", type=int, default=2000)
     ap.add_argument("--batch", type=int, default=256)
@@ -102,10 +102,10 @@ def main(argv=None) -> int:
                     help="temperature of the soft nearest-prompt reading of the text (0: the raw embedding)")
     ap.add_argument("--cfg", type=float, nargs=2, default=(5.0, 3.0), metavar=("START", "END"),
                     help="CFG scale of the teacher (and the flow/guided variants, stored in the checkpoint), u = 0 -> 1")
-    ap.add_argument("--rollout-share", type=float, default=0.5,
+    ap.add_argument("--rollout-share", type=float, default=0.75,
                     help="flow: largest share of each batch from the model's own rollouts (ramped in over the "
                          "second half of the flow steps; 0 = ground-truth histories only)")
-    ap.add_argument("--rollout-depth", type=int, default=3, help="flow: most primitives sampled before the target one")
+    ap.add_argument("--rollout-depth", type=int, default=4, help="flow: most primitives sampled before the target one")
     ap.add_argument("--rollout-pool", type=int, default=2048, help="flow: rollout windows per pool refresh")
     ap.add_argument("--rollout-refresh", type=int, default=200, help="flow: steps between pool refreshes")
     ap.add_argument("--dec-weight", type=float, default=1.0,
