@@ -15,6 +15,9 @@ variance per element, and alpha >= 500 makes the clamp bind almost everywhere, s
 step: 0.2 cut joint-limit violations by only ~20 %), and the cost is evaluated at the one-step
 endpoint estimate z + (1 - u) v rather than at the noisy z_u (``GuidanceConfig.endpoint``);
 ``GuidanceConfig(clamp=0.2, endpoint=False)`` is the paper's literal setting.
+Third round (README "Third round"): because the clamp makes the step sign-like, the smoothness and
+CoM terms (non-zero on every segment) pushed every motion toward holding still; the shipped teacher
+uses barriers only (``lam_sm = lam_stab = 0``, ``lim_margin``, ``lam_rate``), stored in the checkpoint.
 
 Self-collision (measured on 610 histories from closed-loop reflow rollouts of the validation
 prompts, one guided NFE-10 step each). With the paper's lambda_col = 0.01 the collision
@@ -147,8 +150,9 @@ class PhysicsCost(nn.Module):
         self.register_buffer("a_max", torch.tensor(amax, dtype=torch.float32))
 
     def terms(self, q: torch.Tensor, root: torch.Tensor, rpy: torch.Tensor, n_hist: int = 2) -> dict:
-        """The four costs (B,) each on frames (B, T, 29), (B, T, 3), (B, T, 3); the first
-        ``n_hist`` frames enter only the finite differences."""
+        """The costs (B,) each (``lim``, ``col``, ``sm``, ``stab`` of the paper, ``rate`` of the speed
+        and acceleration barrier) on frames (B, T, 29), (B, T, 3), (B, T, 3); the first ``n_hist``
+        frames enter only the finite differences."""
         qf = q[:, n_hist:]
         mg = self.cfg.lim_margin
         lim = (torch.relu(qf - (self.q_max - mg)) ** 2 + torch.relu((self.q_min + mg) - qf) ** 2).sum((1, 2))
