@@ -448,6 +448,24 @@ def resolve_import(target: str, app_dir: Optional[os.PathLike] = None):
         raise ConfigError(f"{module_name!r} has no attribute {attr!r}") from exc
 
 
+def check_process_factory(owner: str, factory: Any, kwargs: Any) -> None:
+    """ConfigError unless ``factory`` is an import string and ``kwargs`` are JSON-able: what a
+    factory needs to be rebuilt in another process without pickle (``owner`` names it in the message)."""
+    import json
+
+    if not isinstance(factory, str) or ":" not in factory:
+        raise ConfigError(f"{owner}.factory must look like 'package.module:callable'; got {factory!r}")
+    try:
+        json.dumps(kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{owner}.kwargs must be JSON-able (they cross to a process); {exc}") from None
+
+
+def call_factory(factory: str, kwargs: Mapping, app_dir: Optional[os.PathLike] = None):
+    """``factory(**kwargs)``, the factory resolved by :func:`resolve_import` (default: the current directory)."""
+    return resolve_import(factory, app_dir or os.getcwd())(**dict(kwargs))
+
+
 def load_generator(spec, app_dir: Optional[os.PathLike] = None):
     """Instantiate a generator from ``[generator]`` (a :class:`GeneratorConfig` or its dict).
 

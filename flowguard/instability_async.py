@@ -100,12 +100,15 @@ class _Job:
                     self.done.set()
 
 
-class _ConcurrentProbe(StepProbe):
-    """A step's probe whose reading may still be computing when it is closed."""
+class DeferredProbe(StepProbe):
+    """A step's probe whose reading may still be computing when it is closed: until then it holds
+    the monitor's job (anything but an :class:`InstabilityReading`), and closing it waits for
+    ``monitor._collect(job)``. Shared by the thread and the process monitors."""
 
     def close(self) -> InstabilityReading:
         with self._lock:
-            job = self._reading if isinstance(self._reading, _Job) else None
+            pending = self._reading
+            job = pending if pending is not None and not isinstance(pending, InstabilityReading) else None
         if job is not None:
             reading = self._monitor._collect(job)
             with self._lock:
@@ -153,7 +156,7 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         """Start a generation step: close the previous probe and return a new (concurrent) one."""
         if self._probe is not None:
             self._probe.close()
-        self._probe = _ConcurrentProbe(self, self._step)
+        self._probe = DeferredProbe(self, self._step)
         return self._probe
 
     def warm_up(self, z: Any, u: Any, cond: Any = None, v: Any = None, velocity_fn: Optional[Callable] = None) -> str:

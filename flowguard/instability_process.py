@@ -48,9 +48,10 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from . import arraywire
+from .config import call_factory, check_process_factory
 from .errors import ConfigError, Stage2WorkerError
-from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading, StepProbe
-from .instability_async import _copy, _describe, combine_chunks
+from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading
+from .instability_async import DeferredProbe, _copy, _describe, combine_chunks
 from .instability_fingerprint import FieldWatch, field_fingerprint
 
 _LOCK_TIMEOUT_S = 1.0
@@ -76,22 +77,14 @@ class VelocityFieldSpec:
     torch_threads: Optional[int] = 1
 
     def __post_init__(self):
-        if not isinstance(self.factory, str) or ":" not in self.factory:
-            raise ConfigError(f"VelocityFieldSpec.factory must look like 'package.module:callable'; got {self.factory!r}")
-        try:
-            json.dumps(self.kwargs)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"VelocityFieldSpec.kwargs must be JSON-able (they cross to a process); {exc}") from None
+        check_process_factory("VelocityFieldSpec", self.factory, self.kwargs)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self))
 
     def build(self) -> Callable:
         """The field, built in this process (what the worker runs)."""
-        from .config import resolve_import
-
-        make = resolve_import(self.factory, self.app_dir or os.getcwd())
-        obj = make(**dict(self.kwargs))
+        obj = call_factory(self.factory, self.kwargs, self.app_dir)
         if self.torch_threads is not None and "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(int(self.torch_threads))
         fn = obj if self.attribute is None else getattr(obj, self.attribute, None)
@@ -303,20 +296,6 @@ class _Job:
         self.probes, self.t0, self.token, self.remote = probes, t0, token, remote
 
 
-class _ProcessProbe(StepProbe):
-    """A step's probe whose reading is shared with the worker process until it is closed."""
-
-    def close(self) -> InstabilityReading:
-        with self._lock:
-            job = self._reading if isinstance(self._reading, _Job) else None
-        if job is not None:
-            reading = self._monitor._collect(job)
-            with self._lock:
-                if self._reading is job:
-                    self._reading = reading
-        return super().close()
-
-
 class ProcessInstabilityMonitor(InstabilityMonitor):
     """An :class:`InstabilityMonitor` that evaluates the probes in a worker process.
 
@@ -400,7 +379,7 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
         """Start a generation step: close the previous probe and return a new one."""
         if self._probe is not None:
             self._probe.close()
-        self._probe = _ProcessProbe(self, self._step)
+        self._probe = DeferredProbe(self, self._step)
         return self._probe
 
     def warm_up(self, z: Any, u: Any, cond: Any = None, v: Any = None, velocity_fn: Optional[Callable] = None) -> str:

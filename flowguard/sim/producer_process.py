@@ -47,6 +47,7 @@ import numpy as np
 
 from .. import arraywire
 from ..decision import Decision
+from ..config import call_factory, check_process_factory
 from ..errors import ConfigError, ProducerProcessError
 from ..protocols import Segment, StageResult
 from .producer import PlannedSegment, prompt_at
@@ -69,17 +70,10 @@ class GuardedFactory:
     app_dir: Optional[str] = None
 
     def __post_init__(self):
-        if not isinstance(self.factory, str) or ":" not in self.factory:
-            raise ConfigError(f"GuardedFactory.factory must look like 'package.module:callable'; got {self.factory!r}")
-        try:
-            json.dumps(self.kwargs)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"GuardedFactory.kwargs must be JSON-able (they cross to a process); {exc}") from None
+        check_process_factory("GuardedFactory", self.factory, self.kwargs)
 
     def build(self):
-        from ..config import resolve_import
-
-        return resolve_import(self.factory, self.app_dir or os.getcwd())(**dict(self.kwargs))
+        return call_factory(self.factory, self.kwargs, self.app_dir)
 
 
 def guarded_from_config(config: Optional[str] = None, app_dir: str = ".", seed: Optional[int] = None,
