@@ -1,4 +1,5 @@
-"""Guarded toy generators the producer process builds from an import string (``sim_fakes:toy_guarded``)."""
+"""Guarded toy generators the producer process builds from an import string (``sim_fakes:toy_guarded``),
+and the helpers the sim and process tests share (``approved_frames``, ``process_alive``)."""
 
 from __future__ import annotations
 
@@ -40,3 +41,22 @@ def toy_guarded(fault=None, slow_s: float = 0.2, seed: int = 0, crash_after: int
 
         guarded.step = crashing
     return guarded
+
+
+def approved_frames(result):
+    """Every frame of every played Gate segment, as (7 + n,) rows keyed by bytes."""
+    rows = set()
+    for item in result.played:
+        seg = item.decision.executed
+        for i in range(seg.num_frames):
+            rows.add(np.concatenate([seg.root_pos[i], seg.root_quat_wxyz[i], seg.joint_pos[i]]).tobytes())
+    return rows
+
+
+def process_alive(pid):
+    """The process exists and is not a zombie (Linux /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

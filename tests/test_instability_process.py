@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from sim_fakes import process_alive
 
 from flowguard.errors import ConfigError
 from flowguard.gate import Gate
@@ -162,26 +163,18 @@ def test_a_late_reading_is_a_rejection_and_is_never_read_for_a_later_step(spec):
 def test_no_orphan_process_after_close_or_garbage_collection(spec):
     mon = monitor(toy_spec())
     pid = mon.worker_pid
-    assert _alive(pid)
+    assert process_alive(pid)
     mon.close()
-    assert not _alive(pid)
+    assert not process_alive(pid)
     mon2 = monitor(toy_spec())
     pid2 = mon2.worker_pid
     del mon2
     gc.collect()
     deadline = time.perf_counter() + 5.0
-    while _alive(pid2) and time.perf_counter() < deadline:
+    while process_alive(pid2) and time.perf_counter() < deadline:
         time.sleep(0.05)
-    assert not _alive(pid2)
+    assert not process_alive(pid2)
 
-
-def _alive(pid):
-    """The process exists and is not a zombie (Linux /proc)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_a_worker_that_cannot_build_its_field_is_a_typed_error(spec):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sim_fakes import approved_frames
 
 from flowguard.config import load_config
 from flowguard.decision_log import read_log
@@ -67,15 +68,6 @@ def guarded_toy(spec, parts, **toy):
     generator = ToyFlowGenerator(spec, embedding_dim=DIM, **toy)
     return gate.wrap(generator, seed=0)
 
-
-def approved_frames(result):
-    """Every frame of every played Gate segment, as (7 + n,) rows keyed by bytes."""
-    rows = set()
-    for item in result.played:
-        seg = item.decision.executed
-        for i in range(seg.num_frames):
-            rows.add(np.concatenate([seg.root_pos[i], seg.root_quat_wxyz[i], seg.joint_pos[i]]).tobytes())
-    return rows
 
 
 def test_fast_generator_keeps_the_buffer_full_and_never_misses(spec, parts):

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from sim_fakes import toy_guarded
+from sim_fakes import approved_frames, process_alive, toy_guarded
 
 from flowguard.errors import ConfigError
 from flowguard.kinematic import KinematicScreen
@@ -22,22 +22,6 @@ WALK = [(0.0, "walk forward")]
 def factory(**kwargs):
     return GuardedFactory("sim_fakes:toy_guarded", kwargs)
 
-
-def approved_frames(result):
-    rows = set()
-    for item in result.played:
-        seg = item.decision.executed
-        for i in range(seg.num_frames):
-            rows.add(np.concatenate([seg.root_pos[i], seg.root_quat_wxyz[i], seg.joint_pos[i]]).tobytes())
-    return rows
-
-
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_process_producer_with_a_slow_generator_holds_counts_and_resyncs():
@@ -111,7 +95,7 @@ def test_the_buffer_is_bounded_and_no_producer_process_outlives_stop():
     p = ProcessGateProducer(factory(), WALK, VirtualClock(), capacity=2, initial_history=g.state.history, fps=50.0,
                             history_frames=2)
     p.start()
-    assert p.error is None and _alive(p.pid)
+    assert p.error is None and process_alive(p.pid)
     assert p.prefill(20.0) == 2
     time.sleep(0.3)  # ~100 fast Gate steps' time: the child must be blocked on the full buffer
     while p._receive(0.0):
@@ -119,7 +103,7 @@ def test_the_buffer_is_bounded_and_no_producer_process_outlives_stop():
     assert p.queue.qsize() == 2, "the child ran more than `capacity` segments ahead"
     pid = p.pid
     p.stop()
-    assert not _alive(pid)
+    assert not process_alive(pid)
 
 
 def test_bad_factory():
