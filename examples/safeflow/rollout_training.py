@@ -27,10 +27,9 @@ import numpy as np
 import torch
 
 from .data import T_FUT, T_HIST, Windows
-from .features import CONTACT_HEIGHT, CONTACT_SPEED, INCREMENTAL, decode
+from .features import CONTACT_HEIGHT, CONTACT_SPEED, INCREMENTAL, decode, euler_zyx_to_quat
 from .fk import G1Kinematics, quat_wxyz_to_matrix
-from .features import euler_zyx_to_quat
-from .flow import guided_cfg_velocity
+from .generator import integrate
 
 __all__ = ["chain_starts", "next_history", "RolloutPool"]
 
@@ -81,18 +80,6 @@ def next_history(fut: torch.Tensor, kin: G1Kinematics, fps: float) -> torch.Tens
     return h
 
 
-@torch.no_grad()
-def sample_latent(net, z0: torch.Tensor, hist_n: torch.Tensor, text: torch.Tensor, nfe: int,
-                  cfg: tuple) -> torch.Tensor:
-    """Euler integration of the CFG-combined field from noise z0, as the flow variant samples."""
-    B = z0.shape[0]
-    c0, c1 = torch.full((B,), float(cfg[0])), torch.full((B,), float(cfg[1]))
-    z = z0
-    for k in range(nfe):
-        z = z + guided_cfg_velocity(net, z, k / nfe, hist_n, text, c0, c1) / nfe
-    return z
-
-
 @dataclass
 class RolloutPool:
     """Rollout training windows: (predicted history, true future) pairs from chains of real clips.
@@ -129,7 +116,8 @@ class RolloutPool:
             for j in range(int(d)):
                 text = self.emb[pick_prompts(self.prompt_ids[rows + T_FUT * j], rng)]
                 z0 = torch.randn(k, m.config["latent_dim"])
-                z = sample_latent(m.flow, z0, hist, text, self.nfe, self.cfg)
+                cond = {"hist": hist, "text": text, "cfg": torch.tensor([list(self.cfg)]).expand(k, 2)}
+                z = integrate(m, m.flow, z0, cond, self.nfe)  # the flow variant's sampler, unguided
                 with torch.no_grad():
                     fut = m.decode_latent(hist, z) * m.feat_std + m.feat_mean
                     hist = (next_history(fut, self.kin, self.fps) - m.feat_mean) / m.feat_std
