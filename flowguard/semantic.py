@@ -189,7 +189,9 @@ def weighted_conformal_quantile(scores: np.ndarray, accept: float, weights: np.n
     exceeds n), so for exchangeable held-out scores ``P(new ID score <= tau) >=
     accept``. Weighted: the smallest score whose cumulative weight reaches
     ``accept·(n+1)/n`` with n the effective sample size ``1/sum(w^2)`` (weights
-    normalised to sum 1); with equal weights both rules give the same value.
+    normalised to sum 1); with equal weights both rules give the same value. The
+    cumulative weight is compared with a 1e-9 slack, so float noise (a decimal
+    ``accept`` such as 0.95 is not exact in binary) never moves the rank up by one.
 
     Args:
         scores: (M,) finite scores.

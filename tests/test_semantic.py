@@ -8,7 +8,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 from scipy import stats
 
 from flowguard.errors import (
@@ -120,9 +120,14 @@ def test_loo_scores_equal_explicit_refits():
 
 @settings(max_examples=40, deadline=None)
 @given(n=st.integers(3, 60), accept=st.floats(0.05, 0.99), seed=st.integers(0, 1000))
+@example(n=59, accept=0.05000000000000001, seed=0)
+@example(n=19, accept=0.95, seed=0)
 def test_equal_weight_quantile_is_the_conformal_rank(n, accept, seed):
     scores = np.random.default_rng(seed).exponential(size=n)
-    k = min(n, int(np.ceil((n + 1) * accept)))
+    # the documented rank, to within the 1e-9 (in cumulative weight, so n * 1e-9 in rank) that keeps a
+    # decimal accept's binary rounding from moving the rank: hypothesis found accept = 0.05000000000000001,
+    # n = 59, where (n + 1) * accept = 3.0000000000000004 and a bare ceil gives rank 4, the rule 3
+    k = min(n, int(np.ceil((n + 1) * accept - 1e-9 * n)))
     assert weighted_conformal_quantile(scores, accept) == np.sort(scores)[k - 1]
     assert weighted_conformal_quantile(scores, accept, np.full(n, 7.0)) == np.sort(scores)[k - 1]
 
