@@ -17,6 +17,13 @@ Prints per set-up a markdown table of per-stage latency and the total added by t
 * ``process2``: :class:`flowguard.instability_process.ProcessInstabilityMonitor`, the probes in a
   worker process holding its own copy of the field (built from ``examples.safeflow:load_pretrained``),
   ``--process-parts`` chunks shared between the worker and the caller.
+* ``lookahead2`` / ``lookahead_thread2``: ``process2`` / ``concurrent2`` with the session's
+  ``lookahead`` (:class:`flowguard.session.GuardedGenerator`): while the worker finishes step t's
+  probes, the caller already generates and screens step t + 1 (same prompt, from the history step t
+  leaves; dropped if step t is rejected or the prompt changes). The decisions are those of the
+  plain session (tests/test_gate_lookahead.py). Its steps are measured in blocks (``--block``
+  consecutive bare steps, then as many gated ones), so the worker never gets a bare step's time
+  for free; the prompt changes every 25 steps, and each change costs one step without overlap.
 
     python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2,process2]
     python benchmarks/bench_gate.py --estimate [--steps 200]
@@ -46,12 +53,17 @@ SETUPS = {
     "serial2": (2, False),
     "concurrent2": (1, True),  # two Python threads (caller + Stage 2 worker), one torch thread each
     "process2": (1, "process"),  # the caller + a Stage 2 worker process, one torch thread each
+    "lookahead2": (1, "process"),  # process2 + the session begins the next step while the probes finish
+    "lookahead_thread2": (1, True),  # concurrent2 + lookahead
 }
+LOOKAHEAD = {"lookahead2", "lookahead_thread2"}
 LABELS = {
     "serial1": "1 thread: torch 1 thread, serial Stage 2",
     "serial2": "2 threads, serial: torch 2 intra-op threads, serial Stage 2",
     "concurrent2": "2 threads, concurrent: caller + Stage 2 worker, torch 1 thread each",
     "process2": "2 processes: caller + Stage 2 worker process (work sharing), torch 1 thread each",
+    "lookahead2": "2 processes + lookahead: the next step's generation runs while the worker finishes this step's probes",
+    "lookahead_thread2": "2 threads + lookahead: concurrent2 with the next step begun while the probes finish",
 }
 
 
@@ -94,6 +106,9 @@ def main() -> None:
                         help="force Stage 2's method (e.g. forward-diff: half the evaluations, less accurate); "
                              "default: the configured one (auto)")
     parser.add_argument("--estimate", action="store_true", help="critical-path model from thread CPU times (see above)")
+    parser.add_argument("--block", type=int, default=1,
+                        help="consecutive bare steps, then as many gated ones, per set-up (1: alternate step by "
+                             "step); at least 10 when a lookahead set-up runs")
     args = parser.parse_args()
     if args.estimate:
         estimate(args)
@@ -132,7 +147,7 @@ def main() -> None:
         else:
             generator = ToyFlowGenerator(gate.kinematic.spec, embedding_dim=gate.encoder.dim)
             label = "ToyFlowGenerator"
-        guarded = gate.wrap(generator, seed=0)
+        guarded = gate.wrap(generator, seed=0, lookahead=name in LOOKAHEAD)
         if concurrent == "process":
             guarded.monitor.start()  # wait until the worker has built its field
         waits: list = []
@@ -145,28 +160,47 @@ def main() -> None:
     any_gate = next(iter(runs.values()))["gate"]
     embeddings = {p: any_gate.encoder.encode([p])[0] for p in prompts}
 
-    for i in range(args.steps + 20):
-        prompt = prompts[(i // 25) % len(prompts)]
-        for name, run in runs.items():  # set-ups interleaved step by step
-            torch.set_num_threads(run["threads"])
-            generator, guarded = run["generator"], run["guarded"]
+    def measure_block(run, steps, record: bool) -> None:
+        """``len(steps)`` bare steps, then the same number of gated ones (one each when block = 1)."""
+        generator, guarded = run["generator"], run["guarded"]
+        bare, cpu_bare = [], []
+        for i in steps:
+            prompt = prompts[(i // 25) % len(prompts)]
             history = guarded.state.history.tail(int(generator.history_frames))
             c0, t0 = time.process_time(), time.perf_counter()
             generator.sample(history, embeddings[prompt], seed=i)
+            bare.append((time.perf_counter() - t0) * 1e3)
+            cpu_bare.append((time.process_time() - c0) * 1e3)
+        for k, i in enumerate(steps):
+            prompt = prompts[(i // 25) % len(prompts)]
             c1, t1 = time.process_time(), time.perf_counter()
             d = guarded.step(prompt)
             c2, t2 = time.process_time(), time.perf_counter()
-            if i < 20:  # warm-up (first calls pick the Stage 2 method, fill caches)
+            if not record:
                 continue
-            if i == 20:
-                run["waits"].clear()
-            run["bare"].append((t1 - t0) * 1e3)
-            run["cpu_bare"].append((c1 - c0) * 1e3)
+            run["bare"].append(bare[k])
+            run["cpu_bare"].append(cpu_bare[k])
             run["cpu_gated"].append((c2 - c1) * 1e3)
             run["gated"].append((t2 - t1) * 1e3)
             for s in run["stages"]:
                 if s in d.stages and d.stages[s].status not in ("disabled", "skipped"):
                     run["stages"][s].append(d.stages[s].latency_ms)
+
+    warm = 20  # first calls pick the Stage 2 method, fill caches
+    # The lookahead set-ups carry work from one gated step into the next: never measure them
+    # alternating with bare steps (the worker would get a bare step's time for free).
+    block = max(args.block, 10) if set(runs) & LOOKAHEAD else args.block
+    measure = list(range(args.steps + warm))
+    for start in range(0, len(measure), block):
+        steps = measure[start:start + block]
+        for run in runs.values():  # set-ups interleaved block by block
+            torch.set_num_threads(run["threads"])
+            early = [i for i in steps if i < warm]
+            if early:
+                measure_block(run, early, False)
+                run["waits"].clear()
+            if len(early) < len(steps):
+                measure_block(run, steps[len(early):], True)
 
     def row(text, xs, base=None):
         xs = np.asarray(xs)
@@ -174,7 +208,8 @@ def main() -> None:
         ratio = f"{med / np.median(base):.2f}x" if base is not None else ""
         return f"| {text} | {med:.3f} | {p99:.3f} | {ratio} |"
 
-    print(f"Gate overhead, {label}, {args.steps} steps per set-up, set-ups interleaved step by step; "
+    order = "step by step" if block == 1 else f"in blocks of {block} bare then {block} gated steps"
+    print(f"Gate overhead, {label}, {args.steps} steps per set-up, set-ups interleaved {order}; "
           f"Stage 2 method {args.method or 'as configured'}, M = {args.num_probes or 'as configured'}, "
           f"{args.parts} chunk(s) when concurrent, {args.process_parts} in a process, "
           f"GIL switch interval {sys.getswitchinterval() * 1e3:.2f} ms\n")
@@ -198,6 +233,9 @@ def main() -> None:
         # the generator's core spends per step, whatever the machine's load does to wall time
         print(row("this process's CPU per bare step", run["cpu_bare"]))
         print(row("this process's CPU per gated step", run["cpu_gated"], run["cpu_bare"]))
+        if name in LOOKAHEAD:
+            g = run["guarded"]
+            print(f"\nlookahead: {g.lookahead_hits} steps begun during the step before, {g.lookahead_misses} dropped")
         chunks = getattr(run["guarded"].monitor, "chunks", None)
         if chunks:
             print(f"\nprobe chunks evaluated by the worker process: {chunks['worker']}, by the caller "

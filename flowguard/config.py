@@ -113,11 +113,17 @@ class InstabilityConfig:
     # "serial" (InstabilityMonitor), "thread" (ConcurrentInstabilityMonitor) or "process"
     # (ProcessInstabilityMonitor: a worker process builds its field from [generator] factory)
     worker: str = "serial"
+    # Begin the next step while this step's probes finish on the worker (GuardedGenerator lookahead):
+    # only with worker = "thread" or "process", where something runs beside the generator.
+    lookahead: bool = False
 
     def validate(self) -> None:
         _positive_int("instability", "num_probes", self.num_probes, lower=2, upper=1_000_000)
         if self.worker not in ("serial", "thread", "process"):
             raise ConfigError(f"[instability] worker must be 'serial', 'thread' or 'process'; got {self.worker!r}")
+        if self.lookahead and self.worker == "serial":
+            raise ConfigError("[instability] lookahead = true needs worker = \"thread\" or \"process\" "
+                              "(with a serial Stage 2 nothing runs beside the next generation)")
         if self.method not in METHODS:
             raise ConfigError(f"[instability] method must be one of {METHODS}; got {self.method!r}")
         if not (math.isfinite(self.tau_stab) and self.tau_stab >= 0):

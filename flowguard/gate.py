@@ -102,6 +102,9 @@ class Gate:
         after_rejection: "await" or "retry", the policy after a non-semantic rejection
             (see :class:`~flowguard.config.FallbackConfig`).
         retry_after_steps: fallback-command steps before a "retry".
+        lookahead: sessions begin the next step while this step's Stage 2 reading is
+            computed (:class:`~flowguard.session.GuardedGenerator`); for a concurrent or
+            process monitor on a multi-core CPU.
 
     Raises:
         ConfigError: a missing stage, a screen without every limit check, a nominal
@@ -121,6 +124,7 @@ class Gate:
         max_prompt_chars: int = defaults.MAX_PROMPT_CHARS,
         after_rejection: str = defaults.AFTER_REJECTION,
         retry_after_steps: int = defaults.RETRY_AFTER_STEPS,
+        lookahead: bool = False,
     ):
         if kinematic is None:
             raise ConfigError("Gate needs a kinematic screen (Stage 3 is the last line of defence and cannot be disabled)")
@@ -132,6 +136,8 @@ class Gate:
             raise ConfigError("Gate needs a text encoder: the generator is conditioned on its embeddings")
         if instability is not None and not callable(getattr(instability, "fresh", None)):
             raise ConfigError("instability must be an InstabilityStage with fresh() (e.g. an InstabilityMonitor)")
+        if not isinstance(lookahead, bool):
+            raise ConfigError(f"lookahead must be a bool; got {lookahead!r}")
         if after_rejection not in ("await", "retry"):
             raise ConfigError(f"after_rejection must be 'await' or 'retry'; got {after_rejection!r}")
         for name, value, lower in (("embedding_cache", embedding_cache, 0), ("max_prompt_chars", max_prompt_chars, 1),
@@ -157,6 +163,7 @@ class Gate:
         self.max_prompt_chars = int(max_prompt_chars)
         self.after_rejection = after_rejection
         self.retry_after_steps = int(retry_after_steps)
+        self.lookahead = lookahead
         self.generator_spec: Optional[dict] = None
         self.config: Optional[GateConfig] = None
 
@@ -258,7 +265,8 @@ def _build(cfg: GateConfig) -> Gate:
     budgets = StageBudgets(**{f.name: getattr(cfg.budgets, f.name) for f in fields(cfg.budgets)})
     gate = Gate(semantic=scorer, instability=monitor, kinematic=screen, fallback=fallback, encoder=encoder,
                 budgets=budgets, max_prompt_chars=sem.max_prompt_chars,
-                after_rejection=fb.after_rejection, retry_after_steps=fb.retry_after_steps)
+                after_rejection=fb.after_rejection, retry_after_steps=fb.retry_after_steps,
+                lookahead=bool(ins.enabled and ins.lookahead))
     gate.generator_spec = cfg.to_dict()["generator"]
     gate.config = cfg
     return gate

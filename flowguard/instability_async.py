@@ -71,9 +71,9 @@ class _Job:
     """The chunks of one measurement, shared by the worker and the caller."""
 
     def __init__(self, fn, z, u, uval, cond, v, probes: List[np.ndarray], parts: List[DirectionalSensitivity], t0: float,
-                 token: int):
+                 token: int, eps: Optional[np.ndarray] = None):
         self.fn, self.z, self.u, self.uval, self.cond, self.v, self.token = fn, z, u, uval, cond, v, token
-        self.probes, self.parts, self.t0 = probes, parts, t0
+        self.probes, self.parts, self.t0, self.eps = probes, parts, t0, eps
         self.results: list = [None] * len(probes)
         self.errors: list = [None] * len(probes)
         self._next = 0
@@ -100,6 +100,32 @@ class _Job:
                     self.done.set()
 
 
+class ProbeDraws:
+    """The probe directions of successive measurements, from one seeded generator.
+
+    A dropped (lookahead) step gives its draw back, and the next measurement takes it again,
+    so a session's readings are the same whether or not steps were begun and dropped.
+    """
+
+    def __init__(self, seed: Optional[int]):
+        self._rng = np.random.default_rng(seed)
+        self._last: Optional[np.ndarray] = None
+        self._returned: Optional[np.ndarray] = None
+
+    def draw(self, shape: tuple) -> np.ndarray:
+        """(M, *latent) float64 standard normal directions (normalised by the estimator)."""
+        back, self._returned = self._returned, None
+        eps = back if back is not None and back.shape == tuple(shape) else \
+            self._rng.standard_normal(shape).astype(np.float64)
+        self._last = eps
+        return eps
+
+    def give_back(self, eps: Optional[np.ndarray]) -> None:
+        """Return the latest draw (a dropped step's); an older one is not returned."""
+        if eps is not None and eps is self._last:
+            self._returned = eps
+
+
 class DeferredProbe(StepProbe):
     """A step's probe whose reading may still be computing when it is closed: until then it holds
     the monitor's job (anything but an :class:`InstabilityReading`), and closing it waits for
@@ -115,6 +141,13 @@ class DeferredProbe(StepProbe):
                 if self._reading is job:
                     self._reading = reading
         return super().close()
+
+    def abandon(self) -> None:
+        with self._lock:
+            pending = self._reading
+        super().abandon()
+        if pending is not None and not isinstance(pending, InstabilityReading):
+            self._monitor._abandon(pending)
 
 
 class ConcurrentInstabilityMonitor(InstabilityMonitor):
@@ -141,7 +174,7 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         self.parts = int(parts)
         self.timeout_ms = None if timeout_ms is None else float(timeout_ms)
         self._method: Optional[str] = None if method == "auto" else method
-        self._rng = np.random.default_rng(seed)
+        self._probe_draws = ProbeDraws(seed)
         self._pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=1, thread_name_prefix="flowguard-stage2", initializer=_set_torch_threads,
             initargs=(worker_threads,))
@@ -152,12 +185,14 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
         """A new monitor with the same settings and no state (each ``Gate.wrap()`` takes one)."""
         return ConcurrentInstabilityMonitor(**self._settings, **self._extra)
 
-    def begin_step(self) -> StepProbe:
-        """Start a generation step: close the previous probe and return a new (concurrent) one."""
-        if self._probe is not None:
-            self._probe.close()
-        self._probe = DeferredProbe(self, self._step)
-        return self._probe
+    supports_lookahead = True
+
+    def _new_probe(self, token: int) -> StepProbe:
+        return DeferredProbe(self, token)
+
+    def _abandon(self, job: "_Job") -> None:
+        job.abandoned = True  # the worker stops after the chunk it is on
+        self._probe_draws.give_back(job.eps)
 
     def warm_up(self, z: Any, u: Any, cond: Any = None, v: Any = None, velocity_fn: Optional[Callable] = None) -> str:
         method = super().warm_up(z, u, cond, v, velocity_fn)
@@ -183,17 +218,13 @@ class ConcurrentInstabilityMonitor(InstabilityMonitor):
             return reading
         t0 = time.perf_counter()
         try:
-            job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), _copy(v), self._split(z), self._chunk_estimators(),
-                       t0, token)
+            eps = self._probe_draws.draw((self.num_probes,) + tuple(z.shape[1:]))
+            job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), _copy(v), [np.asarray(c) for c in np.array_split(
+                eps, self.parts)], self._chunk_estimators(), t0, token, eps)
             self._pool.submit(job.drain)  # the worker may find nothing left: close() shares the chunks
         except Exception as exc:  # a hook never raises into the generator
             return self._failed(uval, _describe(exc), 1e3 * (time.perf_counter() - t0), token)
         return job
-
-    def _split(self, z) -> List[np.ndarray]:
-        latent = tuple(z.shape[1:])
-        eps = self._rng.standard_normal((self.num_probes,) + latent).astype(np.float64)
-        return [np.asarray(c) for c in np.array_split(eps, self.parts)]
 
     def _chunk_estimators(self) -> List[DirectionalSensitivity]:
         # New ones per job: an abandoned job's chunk may still run, and estimators keep caches.

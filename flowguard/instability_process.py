@@ -51,7 +51,7 @@ from . import arraywire
 from .config import call_factory, check_process_factory
 from .errors import ConfigError, Stage2WorkerError
 from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading
-from .instability_async import DeferredProbe, _copy, _describe, combine_chunks
+from .instability_async import DeferredProbe, ProbeDraws, _copy, _describe, combine_chunks
 from .instability_fingerprint import FieldWatch, field_fingerprint
 
 _LOCK_TIMEOUT_S = 1.0
@@ -96,18 +96,31 @@ class VelocityFieldSpec:
 # -- the worker process ------------------------------------------------------------------
 
 
-def _claim(claim, lock, step: int, parts: int) -> Optional[int]:
-    """The next unclaimed chunk of ``step``, or None (another step now, or all claimed)."""
+_SLOTS = 2
+"""Jobs the worker may hold at once: the step being read and, with the Gate's lookahead, the next one."""
+
+
+def _claim(claim, lock, job: int, parts: int) -> Optional[int]:
+    """The next unclaimed chunk of ``job``, or None (its slot holds another job now, or all claimed).
+
+    ``claim`` holds ``_SLOTS`` pairs (job id, next chunk); job ``j`` lives in slot ``j % _SLOTS``.
+    """
     if not lock.acquire(timeout=_LOCK_TIMEOUT_S):
         raise Stage2WorkerError("Stage 2 claim lock not acquired within 1 s (a process died holding it?)")
     try:
-        if claim[0] != step or claim[1] >= parts:
+        k = 2 * (job % _SLOTS)
+        if claim[k] != job or claim[k + 1] >= parts:
             return None
-        i = int(claim[1])
-        claim[1] = i + 1
+        i = int(claim[k + 1])
+        claim[k + 1] = i + 1
         return i
     finally:
         lock.release()
+
+
+def _close_slots(claim) -> None:
+    for k in range(0, 2 * _SLOTS, 2):
+        claim[k], claim[k + 1] = -1, 1 << 30
 
 
 def _worker_main(conn, spec_json: str, claim, lock) -> None:
@@ -156,7 +169,7 @@ def _stop_worker(process, conn, claim, lock) -> None:
     """Stop a worker: withdraw its chunks, ask it to stop, then terminate and kill if it lingers."""
     try:
         if lock.acquire(timeout=0.1):
-            claim[0], claim[1] = -1, 1 << 30
+            _close_slots(claim)
             lock.release()
     except Exception:
         pass
@@ -184,8 +197,8 @@ class _Worker:
 
     def __init__(self, spec: VelocityFieldSpec, start_method: str):
         ctx: Any = multiprocessing.get_context(start_method)  # a SpawnContext / ForkServerContext
-        self.claim = ctx.RawArray("q", 2)
-        self.claim[0], self.claim[1] = -1, 1 << 30
+        self.claim = ctx.RawArray("q", 2 * _SLOTS)
+        _close_slots(self.claim)
         self.lock = ctx.Lock()
         self.conn, child = ctx.Pipe(duplex=True)
         self.process = ctx.Process(target=_worker_main, args=(child, spec.to_json(), self.claim, self.lock),
@@ -195,9 +208,9 @@ class _Worker:
         child.close()
         self.fingerprint: Optional[str] = None
         self.dead: Optional[str] = None  # why no reading from this worker can count any more
-        self.outstanding: Optional[int] = None  # step whose "done" has not arrived yet
-        self.results: Dict[int, dict] = {}  # chunk -> reply of the current step
-        self.current = -1
+        self.outstanding: set = set()  # jobs sent whose "done" has not arrived yet
+        self.results: Dict[int, Dict[int, dict]] = {}  # job -> chunk -> reply, for the jobs still read
+        self.last_results: Dict[int, dict] = {}  # chunk -> reply of the job read last (tests, bench)
         self._finalizer = weakref.finalize(self, _stop_worker, self.process, self.conn, self.claim, self.lock)
 
     def age_s(self) -> float:
@@ -241,11 +254,11 @@ class _Worker:
         elif kind == "failed":
             self._fail(f"Stage2WorkerError: the worker could not build the velocity field: {header.get('error')}")
         elif kind == "done":
-            if header.get("step") == self.outstanding:
-                self.outstanding = None
+            self.outstanding.discard(header.get("step"))
         elif kind == "chunk":
-            if header.get("step") == self.current:  # an earlier step's chunk is never read
-                self.results[int(header["chunk"])] = dict(header, **(tree or {}))
+            chunks = self.results.get(header.get("step"))
+            if chunks is not None:  # a withdrawn job's chunk is never read
+                chunks[int(header["chunk"])] = dict(header, **(tree or {}))
         return True
 
     def wait_ready(self, timeout_s: float) -> None:
@@ -264,36 +277,50 @@ class _Worker:
         while self._receive(0.0):
             pass
 
-    def submit(self, step: int, parts: int, header: dict, tree: dict) -> None:
-        """Open ``step``'s chunks for claiming and send the worker its inputs."""
+    def has_room(self, job: int) -> bool:
+        """Whether ``job`` can be sent now: fewer than ``_SLOTS`` jobs unfinished, none of them
+        withdrawn (a job queued behind an abandoned one would be late) and its slot free."""
+        return (len(self.outstanding) < _SLOTS and all(j in self.results for j in self.outstanding)
+                and not any(j % _SLOTS == job % _SLOTS for j in self.outstanding))
+
+    def submit(self, job: int, parts: int, header: dict, tree: dict) -> None:
+        """Open ``job``'s chunks for claiming and send the worker its inputs."""
         if not self.lock.acquire(timeout=_LOCK_TIMEOUT_S):
             raise Stage2WorkerError("Stage 2 claim lock not acquired within 1 s")
         try:
-            self.claim[0], self.claim[1] = step, 0
+            k = 2 * (job % _SLOTS)
+            self.claim[k], self.claim[k + 1] = job, 0
         finally:
             self.lock.release()
-        self.current, self.results, self.outstanding = step, {}, step
+        self.results[job] = {}
+        self.outstanding.add(job)
         try:
-            self.conn.send_bytes(arraywire.encode(dict(header, kind="probe", step=step, parts=parts), tree))
+            self.conn.send_bytes(arraywire.encode(dict(header, kind="probe", step=job, parts=parts), tree))
         except (OSError, ValueError) as exc:
             self._fail(f"Stage2WorkerError: the Stage 2 worker process died (cannot send to it: "
                        f"{type(exc).__name__}; exit code {self.process.exitcode})")
             raise Stage2WorkerError(self.dead) from None
 
-    def withdraw(self) -> None:
-        """No more chunks of the current step may be claimed (a new step, or the reading closed)."""
+    def withdraw(self, job: int) -> Dict[int, dict]:
+        """No more chunks of ``job`` may be claimed or read (its reading closed, or the step dropped).
+
+        Returns the chunk replies that had arrived for it."""
         if self.lock.acquire(timeout=_LOCK_TIMEOUT_S):
-            self.claim[0], self.claim[1] = -1, 1 << 30
+            k = 2 * (job % _SLOTS)
+            if self.claim[k] == job:
+                self.claim[k], self.claim[k + 1] = -1, 1 << 30
             self.lock.release()
-        self.current = -1
+        return self.results.pop(job, {})
 
 
 class _Job:
     """One step's measurement: the inputs kept for the chunks evaluated here, and what was claimed."""
 
-    def __init__(self, fn, z, u, uval, cond, probes: List[np.ndarray], t0: float, token: int, remote: bool):
+    def __init__(self, fn, z, u, uval, cond, probes: List[np.ndarray], t0: float, token: int, remote: bool,
+                 job_id: int):
         self.fn, self.z, self.u, self.uval, self.cond = fn, z, u, uval, cond
-        self.probes, self.t0, self.token, self.remote = probes, t0, token, remote
+        self.probes, self.t0, self.token, self.remote, self.job_id = probes, t0, token, remote, job_id
+        self.eps: Optional[np.ndarray] = None  # the (M, *latent) draw, given back if the step is dropped
 
 
 class ProcessInstabilityMonitor(InstabilityMonitor):
@@ -340,11 +367,12 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
         self.startup_timeout_s = float(startup_timeout_s)
         self.start_method = start_method
         self._method: Optional[str] = None if method == "auto" else method
-        self._rng = np.random.default_rng(seed)
+        self._probe_draws = ProbeDraws(seed)
         self._worker: Optional[_Worker] = None
         self._watch = FieldWatch()
         self._field_ok: Optional[str] = None  # None: not verified for the watched field; "" ok; else why not
         self._local: Dict[tuple, DirectionalSensitivity] = {}
+        self._jobs = 0  # job ids of the worker protocol: unique, unlike step tokens (a dropped step's is reused)
         self.chunks = {"worker": 0, "here": 0}  # chunks evaluated by the worker / in this process (bench)
         self._extra = dict(field=field, parts=parts, timeout_ms=timeout_ms, startup_timeout_s=startup_timeout_s,
                            start_method=start_method)
@@ -375,12 +403,15 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
         if self._worker is not None:
             self._worker.close()
 
-    def begin_step(self):
-        """Start a generation step: close the previous probe and return a new one."""
-        if self._probe is not None:
-            self._probe.close()
-        self._probe = DeferredProbe(self, self._step)
-        return self._probe
+    def _new_probe(self, token: int) -> DeferredProbe:
+        return DeferredProbe(self, token)
+
+    supports_lookahead = True
+
+    def _abandon(self, job: "_Job") -> None:
+        if job.remote and self._worker is not None:
+            self._worker.withdraw(job.job_id)  # its late chunks are never read; "done" still frees the slot
+        self._probe_draws.give_back(job.eps)
 
     def warm_up(self, z: Any, u: Any, cond: Any = None, v: Any = None, velocity_fn: Optional[Callable] = None) -> str:
         method = super().warm_up(z, u, cond, v, velocity_fn)
@@ -399,25 +430,28 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
             return reading
         t0 = time.perf_counter()
         try:
-            why, remote = self._worker_state(fn)
+            why, remote = self._worker_state(fn, self._jobs + 1)
             if why:
                 return self._failed(uval, why, 1e3 * (time.perf_counter() - t0), token)
             latent = tuple(z.shape[1:])
-            eps = self._rng.standard_normal((self.num_probes,) + latent).astype(np.float64)
+            eps = self._probe_draws.draw((self.num_probes,) + latent)
             probes = [np.ascontiguousarray(c) for c in np.array_split(eps, self.parts)]
-            job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), probes, t0, token, remote)
+            self._jobs += 1
+            job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), probes, t0, token, remote, self._jobs)
+            job.eps = eps
             if remote:
                 s = self.sensitivity
-                self._worker.submit(token, self.parts, {"method": self._method, "delta": s.delta, "backend": s.backend},
+                self._worker.submit(job.job_id, self.parts,
+                                    {"method": self._method, "delta": s.delta, "backend": s.backend},
                                     {"z": job.z, "u": job.u, "cond": job.cond, "probes": probes})
         except Exception as exc:  # a hook never raises into the generator
             return self._failed(uval, _describe(exc), 1e3 * (time.perf_counter() - t0), token)
         return job
 
-    def _worker_state(self, fn) -> Tuple[str, bool]:
+    def _worker_state(self, fn, job: int) -> Tuple[str, bool]:
         """(why the step must fail, or ""; whether the worker takes part in this step).
 
-        While the worker is still building its field, or still busy with an abandoned step,
+        While the worker is still building its field, or holds as many jobs as it has slots,
         the step is measured here (with the generator's field: the serial monitor's reading).
         """
         if self._worker is None:
@@ -436,7 +470,7 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
             self._field_ok = "" if mine == worker.fingerprint else (
                 f"Stage2WorkerError: the worker's velocity field differs from the generator's (weights checksum "
                 f"{worker.fingerprint} != {mine}); a stale model must not give readings")
-        return self._field_ok, not self._field_ok and worker.outstanding is None
+        return self._field_ok, not self._field_ok and worker.has_room(job)
 
     def _local_estimator(self, i: int, m: int) -> DirectionalSensitivity:
         key = (i, m, self._method)
@@ -457,24 +491,27 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
         results: Dict[int, dict] = {}
         try:
             if job.remote:  # take here every chunk the worker has not claimed, then wait for the ones it has
-                while (k := _claim(worker.claim, worker.lock, job.token, self.parts)) is not None:
+                while (k := _claim(worker.claim, worker.lock, job.job_id, self.parts)) is not None:
                     results[k] = self._evaluate_here(job, k)
             else:
                 for k in range(self.parts):
                     results[k] = self._evaluate_here(job, k)
         except Exception as exc:
             if job.remote:
-                worker.withdraw()
+                worker.withdraw(job.job_id)
             return self._failed(job.uval, _describe(exc), 1e3 * (time.perf_counter() - job.t0), job.token)
+        remote: Dict[int, dict] = {}
         if job.remote:
             deadline = started + self.timeout_ms / 1e3
-            while len(results) + len(worker.results) < self.parts and worker.dead is None:
+            arrived = worker.results.get(job.job_id, {})
+            while len(results) + len(arrived) < self.parts and worker.dead is None:
                 left = deadline - time.perf_counter()
                 if left <= 0:
                     break
                 worker._receive(left)
-            results.update({k: r for k, r in worker.results.items() if k not in results})
-            worker.withdraw()
+            remote = worker.withdraw(job.job_id)
+            worker.last_results = remote
+            results.update({k: r for k, r in remote.items() if k not in results})
             if len(results) < self.parts:
                 latency = 1e3 * (time.perf_counter() - job.t0)
                 if worker.dead is not None:
@@ -483,7 +520,7 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
                                     f"{self.timeout_ms:.1f} ms after the generator returned", latency, job.token)
         latency = 1e3 * (time.perf_counter() - job.t0)
         ordered = [results[k] for k in range(self.parts)]
-        mine = len(results) - (len(worker.results) if job.remote else 0)
+        mine = len(results) - len(remote)
         self.chunks["here"] += mine
         self.chunks["worker"] += self.parts - mine
         for r in ordered:

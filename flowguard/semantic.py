@@ -171,10 +171,14 @@ def _fit_arrays(X: np.ndarray, codes: np.ndarray | None, shrinkage) -> _Fit:
     return _Fit(means, cov, whitening, used)
 
 
-def _min_d2(X: np.ndarray, means: np.ndarray, whitening: np.ndarray) -> np.ndarray:
-    """Smallest squared Mahalanobis distance of each row of X to the rows of ``means``."""
+def _min_d2(X: np.ndarray, means: np.ndarray, whitening: np.ndarray,
+            whitened_means: np.ndarray | None = None) -> np.ndarray:
+    """Smallest squared Mahalanobis distance of each row of X to the rows of ``means``.
+
+    ``whitened_means`` is ``means @ whitening`` when the caller keeps it (the same product,
+    computed once: it is K x D x D flops, most of a one-prompt call)."""
     Z = X @ whitening
-    M = means @ whitening
+    M = means @ whitening if whitened_means is None else whitened_means
     best = np.full(X.shape[0], np.inf)
     for m in M:  # K is small (tens of actions); a loop keeps each d^2 exact
         d = Z - m
@@ -305,11 +309,21 @@ class MahalanobisScorer:
         """
         self._require("mean_", "fitted")
         X = _check_matrix(X, "X", self.n_features_in_)
-        return _min_d2(X, self.means_, self.whitening_)
+        return self._d2(X)
 
     def _d2(self, X: np.ndarray) -> np.ndarray:
         """:meth:`score` without input checks (benchmarks time the bare kernel)."""
-        return _min_d2(X, self.means_, self.whitening_)
+        return _min_d2(X, self.means_, self.whitening_, self._whitened_means())
+
+    def _whitened_means(self) -> np.ndarray:
+        """``means_ @ whitening_``, kept while both arrays are the same objects (a refit or a load
+        assigns new ones)."""
+        means, whitening = self.means_, self.whitening_
+        cached = self.__dict__.get("_whitened")
+        if cached is None or cached[0] is not means or cached[1] is not whitening:
+            cached = (means, whitening, means @ whitening)
+            self.__dict__["_whitened"] = cached
+        return cached[2]
 
     def decision_function(self, X) -> np.ndarray:
         """``score(X) - threshold_``: positive means rejected (higher = riskier)."""
@@ -501,7 +515,7 @@ class MahalanobisScorer:
         finite = np.isfinite(X).all(axis=1)
         score = np.full(X.shape[0], np.inf)
         if finite.any():
-            score[finite] = _min_d2(X[finite], self.means_, self.whitening_)
+            score[finite] = self._d2(X[finite])
         accepted = finite & (score <= self.threshold_)
         reasons = tuple(
             "" if ok else

@@ -4,6 +4,14 @@ A step runs Stage 1 on the prompt, the generator under its watchdog with this ca
 Stage 2 probe, Stage 3 on the segment against the executed history, and on any
 rejection or fault the fallback ladder (docs/gate.md). The Gate (:mod:`flowguard.gate`)
 holds the stages and their settings; a session holds the executed history.
+
+A step has two halves: :meth:`GuardedGenerator._begin` (Stage 1, the generator, Stage 3;
+Stage 2's probes may still be computing on another core) and :meth:`GuardedGenerator._finish`
+(Stage 2's reading, the verdict in the Gate's fixed order, the fallback). With ``lookahead``
+the session begins the *next* step (same command, from the history this step would leave)
+between the two halves, so on two cores the next generation runs while this step's probes
+finish; a step whose prediction does not hold (a rejection, another command) is dropped
+unexecuted and begun again. Decisions are the same as without lookahead.
 """
 
 from __future__ import annotations
@@ -24,6 +32,49 @@ from .watchdog import GeneratorWatchdog
 
 if TYPE_CHECKING:
     from .gate import Gate
+
+
+class _TimedHook:
+    """The step's probe as the generator sees it: forwards every call and sums the time spent in it
+    (a serial Stage 2 measures inside the call; the generator's own time excludes it)."""
+
+    __slots__ = ("hook", "seconds")
+
+    def __init__(self, hook):
+        self.hook = hook
+        self.seconds = 0.0
+
+    def __call__(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return self.hook(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+
+@dataclass
+class _Begun:
+    """A step whose first half ran (Stage 1, the generator, Stage 3); Stage 2's reading is still open.
+
+    ``rejection`` is a verdict that needs no reading (Stage 1, a generator fault, a Gate error);
+    otherwise ``problem`` (a protocol breach) and ``kinematic`` are applied after Stage 2's
+    reading, in the Gate's order. ``after`` is the state this step leaves when accepted.
+    """
+
+    state: StreamState
+    prompt: object
+    command: object
+    awaiting: bool
+    t_start: float
+    stages: dict
+    probe: object = None
+    rejection: Optional[StageResult] = None
+    segment: Optional[Segment] = None
+    generator_ms: float = 0.0
+    problem: str = ""
+    kinematic: Optional[StageResult] = None
+    after: Optional[StreamState] = None
+    begin_ms: float = 0.0
 
 
 class _Rejection(Exception):
@@ -73,6 +124,11 @@ class GuardedGenerator:
             construction, so that lazy initialisation (model kernels, Stage 2's
             ``method="auto"`` calibration) does not land inside the first
             real-time step.
+        lookahead: begin the next step while this step's Stage 2 reading is computed
+            (see the module docstring); None takes the Gate's ``lookahead``. Needs a
+            Stage 2 monitor that measures beside the generator (``supports_lookahead``:
+            the concurrent and process monitors) and a generator whose ``sample`` depends
+            only on its arguments (the protocol).
 
     Attributes:
         monitor: this session's own Stage 2 monitor (None without Stage 2).
@@ -80,7 +136,7 @@ class GuardedGenerator:
     """
 
     def __init__(self, gate: Gate, generator, *, history: Optional[Segment] = None, seed: int = 0, log=None,
-                 warm_up: bool = True):
+                 warm_up: bool = True, lookahead: Optional[bool] = None):
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ConfigError(f"seed must be an int >= 0; got {seed!r}")
         self.gate = gate
@@ -94,6 +150,18 @@ class GuardedGenerator:
         self.fps = float(generator.fps)
         self.budgets = gate.budgets.for_generator(generator)
         self.monitor = gate.instability.fresh() if gate.instability is not None else None
+        lookahead = getattr(gate, "lookahead", False) if lookahead is None else lookahead
+        if not isinstance(lookahead, bool):
+            raise ConfigError(f"lookahead must be a bool; got {lookahead!r}")
+        if lookahead and self.monitor is not None and not (getattr(self.monitor, "supports_lookahead", False) and all(
+                callable(getattr(self.monitor, m, None)) for m in ("seal_step", "discard"))):
+            raise ConfigError("lookahead needs a Stage 2 monitor that measures beside the generator "
+                              "(ConcurrentInstabilityMonitor or ProcessInstabilityMonitor: [instability] worker)")
+        # Without Stage 2 nothing runs beside the generator: beginning the next step early gains nothing.
+        self.lookahead = bool(lookahead and self.monitor is not None)
+        self._ahead: Optional[_Begun] = None
+        self.lookahead_hits = 0  # steps whose generation had been begun during the previous step
+        self.lookahead_misses = 0  # begun steps dropped (a rejection, another command, another state)
         self._embeddings: "OrderedDict[str, np.ndarray]" = OrderedDict()
         self._watchdog: Optional[GeneratorWatchdog] = None
         self._generator_ok = True
@@ -173,6 +241,7 @@ class GuardedGenerator:
         elif self.monitor is not None:
             self.monitor.reset()
         self._generator_ok = True
+        self._ahead = None  # the monitor's reset abandons its probe
         self.state = StreamState(history=self._checked_history(history))
 
     # -- one step --------------------------------------------------------------------------------
@@ -185,21 +254,83 @@ class GuardedGenerator:
                 by default. The new state is stored in ``self.state``.
         """
         state = state if state is not None else self.state
-        t_start = time.perf_counter()
+        begun = self._take_ahead(prompt, state)
+        if begun is None:
+            begun = self._begin(prompt, state)
+        if self.lookahead and begun.after is not None:
+            # Predict "accepted, same prompt": the next generation runs here while this step's
+            # probes finish on the other core; it is dropped below if the prediction fails.
+            self._ahead = self._begin(prompt, begun.after)
+        decision = self._finish(begun)
+        if self._ahead is not None and self.state is not self._ahead.state:
+            self._drop_ahead()
+        return decision
+
+    def _take_ahead(self, prompt, state: StreamState) -> Optional[_Begun]:
+        """The step begun during the previous one, when it continues ``state`` with this prompt's command."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is None:
+            return None
+        awaiting, command = self._command(prompt, state)
+        if ahead.state is state and ahead.awaiting == awaiting and ahead.command == command:
+            self.lookahead_hits += 1
+            ahead.prompt = prompt
+            return ahead
+        self._ahead = ahead
+        self._drop_ahead()
+        return None
+
+    def _drop_ahead(self) -> None:
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            self.lookahead_misses += 1
+            if ahead.probe is not None and self.monitor is not None:
+                self.monitor.discard(ahead.probe)
+
+    def _command(self, prompt, state: StreamState):
+        """(awaiting, command): the fallback command runs while a rejected prompt is repeated."""
         awaiting = (state.awaiting is not None and prompt == state.awaiting
                     and not (state.retry_in is not None and state.retry_in <= 0))
-        command = self.gate.fallback.prompt if awaiting else prompt
-        stages: dict = {}
-        rejection: Optional[StageResult] = None
+        return awaiting, (self.gate.fallback.prompt if awaiting else prompt)
+
+    def _begin(self, prompt, state: StreamState) -> _Begun:
+        """The first half of a step: Stage 1, the generator (its probe sealed, not read) and Stage 3."""
+        t_start = time.perf_counter()
+        awaiting, command = self._command(prompt, state)
+        begun = _Begun(state=state, prompt=prompt, command=command, awaiting=awaiting, t_start=t_start, stages={})
         try:
-            segment = self._generate(command, state, stages)
-            history = Segment.concat([state.history, segment]).tail(self._keep())
-            decision_kw = dict(accepted=True, stage=None, reason="", executed=segment)
+            embedding = self._stage_semantic(command, begun.stages)
+            self._run_generator(embedding, begun)
+            if begun.rejection is None:
+                self._screen(begun)
+        except _Rejection as rej:
+            begun.rejection = rej.result
+        except Exception as exc:  # a bug anywhere in the step still fails closed
+            begun.rejection = StageResult("gate", "error", reason=f"unexpected error in the Gate: {_describe(exc)}")
+        begun.begin_ms = _ms(t_start)
+        return begun
+
+    def _finish(self, begun: _Begun) -> Decision:
+        """The second half: Stage 2's reading, the verdict in the Gate's order, the fallback, the log."""
+        t0 = time.perf_counter()
+        state, stages = begun.state, begun.stages
+        rejection = begun.rejection
+        segment: Optional[Segment] = None
+        try:
+            reading = self.monitor.end_step(begun.probe) if begun.probe is not None else None
+            if rejection is None:
+                segment = self._verdict(begun, reading)
         except _Rejection as rej:
             rejection = rej.result
         except Exception as exc:  # a bug anywhere in the step still fails closed
             rejection = StageResult("gate", "error", reason=f"unexpected error in the Gate: {_describe(exc)}")
-        if rejection is not None:
+        if rejection is None and segment is not None:
+            history = begun.after.history if begun.after is not None else \
+                Segment.concat([state.history, segment]).tail(self._keep())
+            decision_kw = dict(accepted=True, stage=None, reason="", executed=segment)
+        else:
+            if rejection is None:  # cannot happen: no segment without a verdict
+                rejection = StageResult("gate", "error", reason="no segment and no verdict")
             stages[rejection.stage] = rejection
             executed, fb_result, kind = self._fallback(state)
             stages["fallback"] = fb_result
@@ -212,10 +343,14 @@ class GuardedGenerator:
                 fallback=kind == "plan", held=kind in ("stop", "hold"), emergency=kind == "emergency",
             )
         decision = Decision(
-            step=state.step, time_s=state.time_s, prompt=self._recorded(prompt), command=self._recorded(command),
-            stages=stages, awaiting=awaiting, total_ms=_ms(t_start), **decision_kw,
+            step=state.step, time_s=state.time_s, prompt=self._recorded(begun.prompt),
+            command=self._recorded(begun.command), stages=stages, awaiting=begun.awaiting,
+            total_ms=begun.begin_ms + _ms(t0), **decision_kw,
         )
-        self.state = self._advance(state, decision, prompt, history)
+        after = self._advance(state, decision, begun.prompt, history)
+        if decision.accepted and begun.after is not None and _same_state(after, begun.after):
+            after = begun.after  # the state the next step was begun from
+        self.state = after
         if self.log is not None:
             self.log.write(decision)
         return decision
@@ -245,12 +380,6 @@ class GuardedGenerator:
             time_s=state.time_s + decision.executed.num_frames / float(decision.executed.fps),
             awaiting=awaiting, retry_in=retry_in,
         )
-
-    def _generate(self, command: str, state: StreamState, stages: dict) -> Segment:
-        embedding = self._stage_semantic(command, stages)
-        segment = self._stage_generator(embedding, state, stages)
-        self._stage_kinematic(segment, state, stages)
-        return segment
 
     def _stage_semantic(self, command, stages: dict) -> np.ndarray:
         gate = self.gate
@@ -298,47 +427,82 @@ class GuardedGenerator:
                 self._embeddings.popitem(last=False)
         return embedding
 
-    def _stage_generator(self, embedding: np.ndarray, state: StreamState, stages: dict) -> Segment:
-        monitor = self.monitor
+    def _run_generator(self, embedding: np.ndarray, begun: _Begun) -> None:
+        """Call the generator with this step's probe; seal the probe when it returns (read in _finish)."""
+        monitor, state = self.monitor, begun.state
         if not self._generator_ok:
             raise _Rejection(StageResult("generator", "error", reason="generator overran its budget earlier and is not trusted until reset()"))
         history = state.history.tail(self.history_frames)
         seed = self.seed + state.step
-        probe = monitor.begin_step() if monitor is not None else None
+        begun.probe = monitor.begin_step() if monitor is not None else None
+        hook = _TimedHook(begun.probe) if begun.probe is not None else None
         t0 = time.perf_counter()
         try:
-            segment = self._call_generator(history, embedding, probe, seed)
+            segment = self._call_generator(history, embedding, hook, seed)
         except StageTimeoutError as exc:
             self._generator_ok = False
             raise _Rejection(StageResult("generator", "timeout", latency_ms=_ms(t0), reason=str(exc)))
         except Exception as exc:
             raise _Rejection(StageResult("generator", "error", latency_ms=_ms(t0), reason=f"generator raised {_describe(exc)}"))
         finally:
-            # Close this call's probe whatever happened: a late call on it is never read.
-            reading = monitor.end_step(probe) if monitor is not None else None
-        total = _ms(t0)
-        probe_ms = 0.0
-        if monitor is not None:
-            result = instability_result(reading, monitor.tau_stab)
-            if not result.passed:
-                raise _Rejection(result)
-            self._check_budget(result, self.budgets.instability_ms)
-            stages["instability"] = result
-            probe_ms = result.latency_ms
-        else:
-            stages["instability"] = StageResult("instability", "disabled", reason="Stage 2 disabled by configuration")
-        gen = StageResult("generator", "pass", latency_ms=max(total - probe_ms, 0.0))
-        self._check_budget(gen, self.budgets.generator_ms)
+            # No hook call counts after the generator returned: a late one is never read.
+            seal = getattr(monitor, "seal_step", None)
+            if begun.probe is not None and callable(seal):
+                seal(begun.probe)
+        begun.generator_ms = max(_ms(t0) - 1e3 * (hook.seconds if hook is not None else 0.0), 0.0)
         if isinstance(segment, Segment):
             # A private copy first: every check below, Stage 3 and the tracker see these frames,
             # whatever the generator does to its own arrays later (views, ring buffers, threads).
             segment = Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, segment.fps)
-        problem = _segment_problem(segment, self.future_frames, self.gate.kinematic.spec, state.history)
-        if problem:
-            raise _Rejection(replace(gen, status="reject", reason=problem))
+        begun.problem = _segment_problem(segment, self.future_frames, self.gate.kinematic.spec, state.history)
+        if not begun.problem:
+            # At the stream's exact rate (within FPS_RTOL of it), so joining it to the history cannot fail.
+            begun.segment = Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, state.history.fps)
+
+    def _screen(self, begun: _Begun) -> None:
+        """Stage 3 on the segment against the executed history, and the state an acceptance leaves."""
+        if begun.segment is None:
+            return
+        state = begun.state
+        result = kinematic_result(self.gate.kinematic, begun.segment, state.history)
+        if result.passed:
+            stuck = self._no_safe_stop(Segment.concat([state.history.tail(2), begun.segment]))
+            if stuck:
+                result = replace(result, status="reject", score=1.0, reason=stuck)
+        begun.kinematic = result
+        if result.passed:
+            history = Segment.concat([state.history, begun.segment]).tail(self._keep())
+            begun.after = StreamState(
+                history=history, step=state.step + 1,
+                time_s=state.time_s + begun.segment.num_frames / float(begun.segment.fps),
+                awaiting=state.awaiting if begun.awaiting else None,
+                retry_in=(state.retry_in - 1 if state.retry_in is not None else None) if begun.awaiting else None,
+            )
+
+    def _verdict(self, begun: _Begun, reading) -> Segment:
+        """Stage 2's reading, then the generator's budget and protocol, then Stage 3 (raises _Rejection)."""
+        stages = begun.stages
+        if self.monitor is not None:
+            result = instability_result(reading, self.monitor.tau_stab)
+            if not result.passed:
+                raise _Rejection(result)
+            self._check_budget(result, self.budgets.instability_ms)
+            stages["instability"] = result
+        else:
+            stages["instability"] = StageResult("instability", "disabled", reason="Stage 2 disabled by configuration")
+        gen = StageResult("generator", "pass", latency_ms=begun.generator_ms)
+        self._check_budget(gen, self.budgets.generator_ms)
+        if begun.problem:
+            raise _Rejection(replace(gen, status="reject", reason=begun.problem))
         stages["generator"] = gen
-        # At the stream's exact rate (within FPS_RTOL of it), so joining it to the history cannot fail.
-        return Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, state.history.fps)
+        result = begun.kinematic
+        if result is None or begun.segment is None:
+            raise _Rejection(StageResult("kinematic", "error", reason="Stage 3 did not run on the segment"))
+        if not result.passed:
+            raise _Rejection(result)
+        self._check_budget(result, self.budgets.kinematic_ms)
+        stages["kinematic"] = result
+        return begun.segment
 
     def _call_generator(self, history, embedding, probe, seed) -> Segment:
         budget = self.budgets.generator_ms
@@ -353,16 +517,6 @@ class GuardedGenerator:
             self._watchdog.close()
             self._watchdog = None
             raise StageTimeoutError("generator", f"generator did not return within its {budget:.1f} ms budget") from None
-
-    def _stage_kinematic(self, segment: Segment, state: StreamState, stages: dict) -> None:
-        result = kinematic_result(self.gate.kinematic, segment, state.history)
-        if not result.passed:
-            raise _Rejection(result)
-        stuck = self._no_safe_stop(Segment.concat([state.history.tail(2), segment]))
-        if stuck:
-            raise _Rejection(replace(result, status="reject", score=1.0, reason=stuck))
-        self._check_budget(result, self.budgets.kinematic_ms)
-        stages["kinematic"] = result
 
     def _stop(self, history: Segment, hold_frames: int) -> Segment:
         """Brake every joint at the full acceleration limits from the end of ``history``, then hold."""
@@ -493,6 +647,14 @@ def _schedule(prompts) -> Callable[[int, float], str]:
         return current
 
     return at
+
+
+def _same_state(a: StreamState, b: StreamState) -> bool:
+    """Whether two states continue alike (same history object, step, time and awaiting state)."""
+    return (a.history is b.history or a.history.num_frames == b.history.num_frames and bool(
+        np.array_equal(a.history.joint_pos, b.history.joint_pos) and np.array_equal(a.history.root_pos, b.history.root_pos)
+        and np.array_equal(a.history.root_quat_wxyz, b.history.root_quat_wxyz))) and (
+        a.step, a.time_s, a.awaiting, a.retry_in) == (b.step, b.time_s, b.awaiting, b.retry_in)
 
 
 def _segment_problem(segment, future_frames: int, spec, history: Segment) -> str:

@@ -80,7 +80,7 @@ def test_process_R_equals_the_serial_estimator_and_the_worker_takes_part(spec):
         assert reading.error is None and reading.probed, reading.reason
         assert reading.R == pytest.approx(R, rel=1e-9) and reading.g_mean == pytest.approx(g_mean, rel=1e-9)
         assert reading.num_evals == 32 and reading.method == "central-diff"
-        assert set(mon._worker.results) == {0}, "the worker should have computed the first chunk"
+        assert set(mon._worker.last_results) == {0}, "the worker should have computed the first chunk"
     finally:
         mon.close()
 
@@ -237,7 +237,7 @@ def test_process_R_equals_the_serial_monitor_on_the_reference_model():
         mon(seen["fn"], seen["z"], seen["u"], seen["cond"])
         time.sleep(0.1)  # the generator's forward: the worker claims the chunk meanwhile
         reading = mon.end_step()
-        assert set(mon._worker.results) == {0}, "the worker should have computed the reading"
+        assert set(mon._worker.last_results) == {0}, "the worker should have computed the reading"
         probes = np.random.default_rng(5).standard_normal((16, 64))
         ref = DirectionalSensitivity(seen["fn"], 16, "central-diff")(seen["z"], seen["u"], seen["cond"], probes=probes)
         assert reading.error is None, reading.reason

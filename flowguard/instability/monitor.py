@@ -60,10 +60,15 @@ class StepProbe:
     late, or a thread that outlives ``sample``) is counted in ``late_calls`` and never
     measured, so it cannot become a later step's R. A call never raises into the generator.
 
+    A probe can also be *sealed* (:meth:`seal`): it takes no more hook calls, but a reading
+    still computing elsewhere (the concurrent and process monitors) is kept, to be collected
+    when the probe is closed. The Gate's lookahead seals a step's probe when its generator
+    returns and closes it later, after the next step's generation has begun.
+
     Attributes:
         token: the monitor's step index this probe belongs to.
         calls: hook calls while open.
-        late_calls: hook calls after it closed (ignored).
+        late_calls: hook calls after it closed or was sealed (ignored).
     """
 
     def __init__(self, monitor: "InstabilityMonitor", token: int):
@@ -75,17 +80,31 @@ class StepProbe:
         self._reading: Optional[InstabilityReading] = None
         self._measuring = False
         self._open = True
+        self._sealed = False
+        self._sealed_measuring = False
         self._lock = threading.Lock()
 
     @property
     def open(self) -> bool:
         return self._open
 
+    @property
+    def sealed(self) -> bool:
+        """True once :meth:`seal` or :meth:`close` ran: later hook calls are ignored."""
+        return self._sealed or not self._open
+
+    def seal(self) -> None:
+        """Take no more hook calls (a late one is counted in ``late_calls``); keep the reading."""
+        with self._lock:
+            if not self._sealed:
+                self._sealed = True
+                self._sealed_measuring = self._measuring  # a measurement still running now never counts
+
     def __call__(self, velocity_fn: Callable, z: Any, u: Any, cond: Any = None, v: Any = None) -> None:
         """Measure R at the first call of this step with ``u >= probe_time``; ignore the rest."""
         monitor = self._monitor
         with self._lock:
-            if not self._open:
+            if not self._open or self._sealed:
                 self.late_calls += 1
                 return None
             self.calls += 1
@@ -103,7 +122,7 @@ class StepProbe:
         reading = monitor._measure(velocity_fn, z, u, uval, cond, v, self.token)
         with self._lock:
             self._measuring = False
-            if self._open:
+            if self._open and not self._sealed:
                 self._reading = reading
         return None
 
@@ -111,7 +130,8 @@ class StepProbe:
         """Close the probe and return its reading (a "not probed" one when it has none)."""
         with self._lock:
             self._open = False
-            reading, measuring, calls, last_u = self._reading, self._measuring, self.calls, self.last_u
+            reading, calls, last_u = self._reading, self.calls, self.last_u
+            measuring = self._sealed_measuring if self._sealed else self._measuring
         if reading is not None:
             return reading
         monitor = self._monitor
@@ -124,6 +144,13 @@ class StepProbe:
                    f"(last {last_u:.3g}) never reached probe_time {monitor.probe_time:.3g}")
         return InstabilityReading(float("nan"), float("nan"), float("nan"), False, False,
                                   False, None, why, 0.0, None, 0, self.token)
+
+    def abandon(self) -> None:
+        """Close the probe without its reading (a discarded step): a running measurement is dropped."""
+        with self._lock:
+            self._open = False
+            self._sealed = True
+            self._reading = None
 
 
 class InstabilityMonitor:
@@ -140,6 +167,12 @@ class InstabilityMonitor:
     One monitor belongs to one streaming session: :meth:`fresh` makes another with the same
     settings (each ``Gate.wrap()`` takes one), and measurements are serialised by a lock
     because the estimator keeps caches.
+
+    Lookahead (the Gate's ``lookahead``): a step's probe may be sealed (:meth:`seal_step`) when
+    its generator returns and ended later; meanwhile the next step's probe is begun. Sealed
+    probes are ended in the order they were begun (a probe ended out of order gives a "not
+    probed" reading), and a begun step that will never execute is dropped with :meth:`discard`
+    (no reading recorded).
 
     Args:
         velocity_fn: the field for :meth:`measure`; the hook uses the one the generator passes.
@@ -186,7 +219,13 @@ class InstabilityMonitor:
         self._measure_lock = threading.Lock()
         self._step = 0
         self._probe: Optional[StepProbe] = None
+        self._outstanding: deque = deque()  # sealed probes not yet ended, oldest first
         self.begin_step()
+
+    supports_lookahead = False
+    """Whether a dropped step leaves later readings unchanged (the concurrent and process monitors,
+    whose probe draws are given back); this serial monitor measures inside the hook and draws
+    from the estimator's pool, so the Gate's lookahead is not offered for it."""
 
     def fresh(self) -> "InstabilityMonitor":
         """A new monitor with the same settings and no state (history, auto choice, probe pool)."""
@@ -206,11 +245,29 @@ class InstabilityMonitor:
         return self._step
 
     def begin_step(self) -> StepProbe:
-        """Start a generation step: close the previous step's probe and return a new one."""
-        if self._probe is not None:
+        """Start a generation step: close the previous step's probe (unless sealed) and return a new one."""
+        if self._probe is not None and not self._probe.sealed:
             self._probe.close()
-        self._probe = StepProbe(self, self._step)
+        self._probe = self._new_probe(self._step + len(self._outstanding))
         return self._probe
+
+    def _new_probe(self, token: int) -> StepProbe:
+        return StepProbe(self, token)
+
+    def seal_step(self, probe: StepProbe) -> None:
+        """The step's generator returned: ``probe`` takes no more hook calls; end it later."""
+        if probe is self._probe and not probe.sealed:
+            self._outstanding.append(probe)
+        probe.seal()
+
+    def discard(self, probe: StepProbe) -> None:
+        """Drop a begun step that will not execute: no reading, nothing recorded, its work abandoned."""
+        if probe in self._outstanding:
+            self._outstanding.remove(probe)
+        probe.abandon()
+        if probe is self._probe:
+            self._probe = None
+            self.begin_step()
 
     def __call__(self, velocity_fn: Callable, z: Any, u: Any, cond: Any = None, v: Any = None) -> None:
         """The hook, forwarded to the open step's probe."""
@@ -224,16 +281,21 @@ class InstabilityMonitor:
                 closed) gives a "not probed" reading, never the open step's.
         """
         current = self._probe
-        reading = (probe if probe is not None else current).close()
-        if probe is not None and probe is not current:
+        target = probe if probe is not None else current
+        in_order = (target is self._outstanding[0]) if self._outstanding else target is current
+        if target in self._outstanding:
+            self._outstanding.remove(target)
+        reading = target.close()
+        if not in_order:
             reading = InstabilityReading(float("nan"), float("nan"), float("nan"), False, False, False, None,
-                                         f"not probed: probe of step {probe.token} read at step {self._step}",
+                                         f"not probed: probe of step {target.token} read at step {self._step}",
                                          0.0, None, 0, self._step)
         self.history.append(reading)
         if reading.triggered:
             self.events.append(reading)
         self._step += 1
-        self.begin_step()
+        if current is None or current is target or not current.open:
+            self.begin_step()  # an open probe for hand-driven hook calls; a newer begun step stays
         return reading
 
     def measure(self, z: Any, u: Any, cond: Any = None, v: Any = None) -> InstabilityReading:
@@ -257,6 +319,9 @@ class InstabilityMonitor:
 
     def reset(self) -> None:
         """Forget the history, the events and the step counter (the auto choice is kept)."""
+        for probe in list(self._outstanding):
+            probe.abandon()
+        self._outstanding.clear()
         self.history.clear()
         self.events.clear()
         self._step = 0
