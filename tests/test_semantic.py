@@ -438,3 +438,16 @@ def test_file_holds_no_pickle(calibrated, tmp_path):
     assert meta["schema_version"] == 2
     assert {"schema_version", "encoder_name", "dim", "shrinkage", "threshold", "accept", "threshold_rule",
             "class_conditional", "classes", "n_prompts", "calibration_method", "sha256"} <= set(meta)
+
+
+def test_a_refit_scorer_scores_with_its_new_means_not_the_kept_whitened_ones():
+    # The scorer keeps means @ whitening between calls; a refit must not score with the old product.
+    rng = np.random.default_rng(4)
+    first, second = rng.standard_normal((200, 6)), 3.0 + 2.0 * rng.standard_normal((200, 6))
+    probe = rng.standard_normal((5, 6))
+    scorer = MahalanobisScorer(shrinkage=0.1).fit(first)
+    before = scorer.score(probe)
+    scorer.fit(second)
+    fresh = MahalanobisScorer(shrinkage=0.1).fit(second)
+    np.testing.assert_array_equal(scorer.score(probe), fresh.score(probe))
+    assert not np.allclose(scorer.score(probe), before)
