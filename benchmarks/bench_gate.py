@@ -322,22 +322,27 @@ def estimate(args) -> None:
     print(f"| gated, worker process, 1 chunk of 16 probes (+ messages) | {total:.3f} | {total / bare:.2f}x |")
     total = concurrent_critical_path(m["pre"] + m["message"], m["post"], m["stage3"], m["probe8"] + m["message"], 1)
     print(f"| gated, worker process, M = 8 instead of 16 (not the paper's setting) | {total:.3f} | {total / bare:.2f}x |")
+    # lookahead, steady state (the prompt holds, steps accepted): while the worker runs step t's
+    # probes, the caller generates and screens step t + 1, so a step costs the longer of the two
+    total = max(m["pre"] + m["message"] + m["post"] + m["stage3"], m["probe16"] + 2 * m["message"])
+    print(f"| gated, worker process + lookahead (steady state: the caller's step or the worker's probes, "
+          f"the longer) | {total:.3f} | {total / bare:.2f}x |")
 
 
 def concurrent_critical_path(pre: float, post: float, stage3: float, chunk: float, parts: int) -> float:
     """Step time of ConcurrentInstabilityMonitor's schedule on two dedicated cores, ms.
 
     At the hook (``pre`` into the step) the worker starts the chunks one after another; the
-    generator thread finishes its step (``post``), then takes every chunk not yet started
-    (work sharing) and waits for the rest; Stage 3 follows the reading.
+    generator thread finishes its step (``post``) and Stage 3, then takes every chunk not yet
+    started (work sharing) and waits for the rest.
     """
-    worker_free, main_free = pre, pre + post
+    worker_free, main_free = pre, pre + post + stage3
     for _ in range(parts):
         if worker_free <= main_free:
             worker_free += chunk  # the worker got to this chunk first
         else:
             main_free += chunk
-    return max(worker_free, main_free) + stage3
+    return max(worker_free, main_free)
 
 if __name__ == "__main__":
     main()

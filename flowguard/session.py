@@ -319,7 +319,7 @@ class GuardedGenerator:
         try:
             reading = self.monitor.end_step(begun.probe) if begun.probe is not None else None
             if rejection is None:
-                segment = self._verdict(begun, reading)
+                segment = self._verdict(begun, reading, _ms(t0))
         except _Rejection as rej:
             rejection = rej.result
         except Exception as exc:  # a bug anywhere in the step still fails closed
@@ -479,14 +479,20 @@ class GuardedGenerator:
                 retry_in=(state.retry_in - 1 if state.retry_in is not None else None) if begun.awaiting else None,
             )
 
-    def _verdict(self, begun: _Begun, reading) -> Segment:
-        """Stage 2's reading, then the generator's budget and protocol, then Stage 3 (raises _Rejection)."""
+    def _verdict(self, begun: _Begun, reading, wait_ms: float) -> Segment:
+        """Stage 2's reading, then the generator's budget and protocol, then Stage 3 (raises _Rejection).
+
+        ``wait_ms``: how long taking the reading waited. A lookahead step's reading was computed
+        while the next step was generated, so its latency (probe to reading taken) includes that
+        generation; its budget is checked on the wait, the part on the critical path.
+        """
         stages = begun.stages
         if self.monitor is not None:
             result = instability_result(reading, self.monitor.tau_stab)
             if not result.passed:
                 raise _Rejection(result)
-            self._check_budget(result, self.budgets.instability_ms)
+            self._check_budget(replace(result, latency_ms=wait_ms) if self.lookahead else result,
+                               self.budgets.instability_ms)
             stages["instability"] = result
         else:
             stages["instability"] = StageResult("instability", "disabled", reason="Stage 2 disabled by configuration")
