@@ -38,6 +38,7 @@ bandwidth, no thread hand-off cost).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -106,6 +107,8 @@ def main() -> None:
                         help="force Stage 2's method (e.g. forward-diff: half the evaluations, less accurate); "
                              "default: the configured one (auto)")
     parser.add_argument("--estimate", action="store_true", help="critical-path model from thread CPU times (see above)")
+    parser.add_argument("--pin", action="store_true",
+                        help="pin this process to CPU 0 and each Stage 2 worker process to CPU 1 (Linux)")
     parser.add_argument("--block", type=int, default=1,
                         help="consecutive bare steps, then as many gated ones, per set-up (1: alternate step by "
                              "step); at least 10 when a lookahead set-up runs")
@@ -122,6 +125,8 @@ def main() -> None:
 
     import torch
 
+    if args.pin:
+        os.sched_setaffinity(0, {0})
     from flowguard.commands.demo import default_gate
     from flowguard.config import load_generator
     from flowguard.instability_process import VelocityFieldSpec
@@ -150,6 +155,8 @@ def main() -> None:
         guarded = gate.wrap(generator, seed=0, lookahead=name in LOOKAHEAD)
         if concurrent == "process":
             guarded.monitor.start()  # wait until the worker has built its field
+            if args.pin:
+                os.sched_setaffinity(guarded.monitor.worker_pid, {1})
         waits: list = []
         if guarded.monitor is not None:
             guarded.monitor.end_step = _timed(guarded.monitor.end_step, waits)

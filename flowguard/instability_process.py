@@ -457,7 +457,8 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
         if self._worker is None:
             self._worker = _Worker(self.field, self.start_method)
         worker = self._worker
-        worker.drain()
+        if worker.fingerprint is None or not worker.has_room(job):
+            worker.drain()  # news of a finished job or of the field built (a dead worker shows at the next read)
         if worker.fingerprint is None and worker.dead is None and worker.age_s() > self.startup_timeout_s:
             worker._fail(f"Stage2WorkerError: the worker was not ready within {self.startup_timeout_s:g} s")
         if worker.dead is not None:

@@ -179,10 +179,12 @@ def _min_d2(X: np.ndarray, means: np.ndarray, whitening: np.ndarray,
     computed once: it is K x D x D flops, most of a one-prompt call)."""
     Z = X @ whitening
     M = means @ whitening if whitened_means is None else whitened_means
-    best = np.full(X.shape[0], np.inf)
-    for m in M:  # K is small (tens of actions); a loop keeps each d^2 exact
-        d = Z - m
-        np.minimum(best, np.einsum("ij,ij->i", d, d), out=best)
+    best = np.empty(X.shape[0])
+    rows = max(1, (1 << 20) // max(1, M.size))  # bound the (rows, K, D) differences to ~8 MB
+    for i in range(0, X.shape[0], rows):
+        # Differences, not the |z|^2 - 2 z.m + |m|^2 expansion: each d^2 stays exact (no cancellation).
+        d = Z[i:i + rows, None, :] - M[None, :, :]
+        best[i:i + rows] = np.einsum("nkd,nkd->nk", d, d).min(axis=1)
     return best
 
 
