@@ -326,6 +326,10 @@ class InstabilityStage(Protocol):
     :class:`~flowguard.InstabilityMonitor` implements it. ``fresh()`` gives a monitor with
     the same settings and no state (one per streaming session); ``begin_step()`` returns the
     step's :class:`ProbeHook`; ``end_step(probe)`` closes it and returns its reading.
+
+    Optional, for the Gate's lookahead (:class:`~flowguard.session.GuardedGenerator`):
+    ``supports_lookahead = True``, ``seal_step(probe)`` (no more hook calls count; the reading is
+    taken later, in order) and ``discard(probe)`` (a begun step dropped: no reading recorded).
     """
 
     tau_stab: float

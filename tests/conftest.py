@@ -16,6 +16,22 @@ def motions_dir() -> Path:
     return Path(env) if env else PROJECT_ROOT.parent / "shared" / "motions"
 
 
+@pytest.fixture(scope="module")
+def spec():
+    """The shipped G1's RobotSpec (a module may define its own ``spec``)."""
+    from flowguard.kinematic import KinematicScreen
+
+    return KinematicScreen.for_g1().spec
+
+
+@pytest.fixture(scope="module")
+def parts():
+    """(calibrated scorer, prompt table) of gate_parts.make_parts (a module may define its own)."""
+    from gate_parts import make_parts
+
+    return make_parts()
+
+
 @pytest.fixture(scope="session")
 def motions() -> Path:
     path = motions_dir()

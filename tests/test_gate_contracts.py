@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from gate_parts import DIM, OOD_PROMPT, make_gate, make_parts
+from gate_parts import DIM, OOD_PROMPT, make_gate
 
 from flowguard import defaults
 from flowguard.config import SECTIONS, parse_config
@@ -18,16 +18,6 @@ from flowguard.instability import DirectionalSensitivity, InstabilityMonitor
 from flowguard.kinematic import KinematicScreen
 from flowguard.protocols import InstabilityStage, KinematicStage, SemanticStage, StageResult
 from flowguard.testing import ToyFlowGenerator
-
-
-@pytest.fixture(scope="module")
-def spec():
-    return KinematicScreen.for_g1().spec
-
-
-@pytest.fixture(scope="module")
-def parts():
-    return make_parts()
 
 
 def test_each_stage_implements_its_protocol(spec, parts):

@@ -13,23 +13,13 @@ import time
 
 import numpy as np
 import pytest
-from gate_parts import DIM, OOD_PROMPT, TableEncoder, make_gate, make_parts
+from gate_parts import DIM, OOD_PROMPT, TableEncoder, make_gate
 
 from flowguard.errors import CalibrationFileError, ConfigError
 from flowguard.gate import Gate, StageBudgets
 from flowguard.kinematic import KinematicScreen
 from flowguard.protocols import Segment
 from flowguard.testing import ToyFlowGenerator
-
-
-@pytest.fixture(scope="module")
-def spec():
-    return KinematicScreen.for_g1().spec
-
-
-@pytest.fixture(scope="module")
-def parts():
-    return make_parts()
 
 
 def oracle_unsafe(decision, spec, prev: Segment) -> int:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gate_parts import OOD_PROMPT, TableEncoder, make_parts
+from gate_parts import OOD_PROMPT, TableEncoder
 
 from flowguard.errors import ConfigError
 from flowguard.gate import Gate, StageBudgets
@@ -20,16 +20,6 @@ from flowguard.testing import ToyFlowGenerator
 
 SCRIPT = (["walk forward"] * 5 + [OOD_PROMPT] * 3 + ["squat down"] * 4 + ["stand"] * 2 + ["wave"] * 6
           + ["walk forward"] * 4)
-
-
-@pytest.fixture(scope="module")
-def spec():
-    return KinematicScreen.for_g1().spec
-
-
-@pytest.fixture(scope="module")
-def parts():
-    return make_parts()
 
 
 def gate_with(spec, parts, monitor, **kw):
