@@ -10,6 +10,7 @@ seeds, for two set-ups interleaved step by step (so a busy machine slows both al
   Stage 3; the calling thread takes the chunks left at the end), one torch intra-op thread
   per Python thread (torch's setting is process-wide);
 * ``serial2`` (optional): torch on two intra-op threads, serial Stage 2, for comparison.
+* ``off1`` (optional): Stage 2 switched off, the floor every Stage 2 schedule stands on.
 
 Prints per set-up a markdown table of per-stage latency and the total added by the Gate
 (median and p99, ms) and the ratio gated / bare (medians).
@@ -56,6 +57,7 @@ SETUPS = {
     "process2": (1, "process"),  # the caller + a Stage 2 worker process, one torch thread each
     "lookahead2": (1, "process"),  # process2 + the session begins the next step while the probes finish
     "lookahead_thread2": (1, True),  # concurrent2 + lookahead
+    "off1": (1, None),  # Stage 2 switched off: the floor of any Stage 2 schedule (Stage 1, Stage 3, the session)
 }
 LOOKAHEAD = {"lookahead2", "lookahead_thread2"}
 LABELS = {
@@ -65,6 +67,7 @@ LABELS = {
     "process2": "2 processes: caller + Stage 2 worker process (work sharing), torch 1 thread each",
     "lookahead2": "2 processes + lookahead: the next step's generation runs while the worker finishes this step's probes",
     "lookahead_thread2": "2 threads + lookahead: concurrent2 with the next step begun while the probes finish",
+    "off1": "Stage 2 off (1 thread): what Stage 1, Stage 3 and the session cost alone",
 }
 
 
@@ -137,7 +140,9 @@ def main() -> None:
         threads, concurrent = SETUPS[name]
         torch.set_num_threads(threads)
         gate = default_gate(app_dir=ROOT)
-        if concurrent or args.method or args.num_probes:
+        if concurrent is None:
+            gate.instability = None
+        elif concurrent or args.method or args.num_probes:
             field = VelocityFieldSpec("examples.safeflow:load_pretrained", {"variant": args.variant, "num_threads": 1},
                                       app_dir=str(ROOT))
             if args.generator == "toy":
