@@ -166,7 +166,7 @@ def main() -> None:
         if guarded.monitor is not None:
             guarded.monitor.end_step = _timed(guarded.monitor.end_step, waits)
         runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=guarded, waits=waits,
-                          cpu_bare=[], cpu_gated=[],
+                          cpu_bare=[], cpu_gated=[], block_ratios=[],
                           bare=[], gated=[], stages={s: [] for s in ("semantic", "generator", "instability", "kinematic")})
     prompts = ["walk forward", "squat down", "dance with the arms", "stand still"]
     any_gate = next(iter(runs.values()))["gate"]
@@ -197,6 +197,8 @@ def main() -> None:
             for s in run["stages"]:
                 if s in d.stages and d.stages[s].status not in ("disabled", "skipped"):
                     run["stages"][s].append(d.stages[s].latency_ms)
+        if record and len(steps) > 1:  # a paired ratio per block: slow drifts of the host cancel
+            run["block_ratios"].append(float(np.median(run["gated"][-len(steps):]) / np.median(bare)))
 
     warm = 20  # first calls pick the Stage 2 method, fill caches
     # The lookahead set-ups carry work from one gated step into the next: never measure them
@@ -240,6 +242,11 @@ def main() -> None:
         if run["waits"]:
             print(row("  Stage 2 on the critical path: closing the probe (waiting for the reading)", run["waits"]))
         print(row("gated step (total)", gated, bare))
+        if run["block_ratios"]:
+            br = np.asarray(run["block_ratios"])
+            lo, hi = np.percentile(br, [25, 75])
+            print(f"| gated / bare per block of {block} (median of {len(br)} blocks, IQR {lo:.2f}-{hi:.2f}) | | | "
+                  f"{np.median(br):.2f}x |")
         print(row("added by the Gate", np.asarray(gated) - np.asarray(bare)))
         # CPU time of this process (all its threads; a Stage 2 worker *process* is not in it): what
         # the generator's core spends per step, whatever the machine's load does to wall time
