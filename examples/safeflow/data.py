@@ -346,6 +346,28 @@ def sampling_weights(actions: np.ndarray, onset: np.ndarray, stand_share: float 
     return w / w.sum()
 
 
+def window_actions(win: "Windows", clips: list) -> np.ndarray:
+    """(N,) data action of each window: "stand" for stand windows, else its clip's action."""
+    return np.array(["stand" if st or c < 0 else clips[c].action for st, c in zip(win.stand, win.clip_ids)])
+
+
+def boost(actions: np.ndarray, factors: dict) -> np.ndarray:
+    """(N,) multiplier per entry: ``factors[action]`` for listed actions, 1 elsewhere; rows of a
+    (N, K) ``actions`` array (a prompt shared by several actions) take the largest factor."""
+    a = np.asarray(actions)
+    f = np.vectorize(lambda x: float(factors.get(x, 1.0)), otypes=[float])(a) if a.size else np.ones(a.shape)
+    return f.max(1) if f.ndim == 2 else f
+
+
+def prompt_actions(win: "Windows", clips: list) -> dict:
+    """prompt id -> set of the data actions whose windows carry it (stand windows: "stand")."""
+    out: dict = {}
+    for pids, a in zip(win.prompt_ids, window_actions(win, clips)):
+        for p in pids[pids >= 0]:
+            out.setdefault(int(p), set()).add(str(a))
+    return out
+
+
 def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, seed: int = 0,
                  onset_per_clip: int = 0, onset_share: float = 0.0, extra_prompts: Optional[dict] = None) -> Windows:
     """Sliding (2 + 8)-frame windows of every clip, labelled per window: quiet windows at clip

@@ -14,8 +14,8 @@
    phrasings of the actions and on their training prompts (``labels.tsv``); the seed fixes z0 of
    every primitive, so teacher and student rollouts of one seed start each primitive from the same
    noise.
-4. ``gap``: the distillation gap on the states the student visits. Along a student rollout, for
-   each primitive: the student's one-step latent z_s(z0), the guided teacher's z_t(z0) from the
+4. ``gap``: the distillation gap, on the states the student visits (every 4th primitive of its
+   rollouts of the dev phrasings) and on the real clips' histories (with a training prompt). Per state: the student's one-step latent z_s(z0), the guided teacher's z_t(z0) from the
    same noise, and z_t(z0') from other noise. gap = |z_s - z_t| / |z_t(z0) - z_t(z0')| (0: the
    student copies its teacher; ~1: no closer than another teacher sample), and spread = the
    student's latent spread over z0 / the teacher's (< 1: the student averages modes, which damps
@@ -196,35 +196,60 @@ def distillation_gap(teacher, student, cond: dict, z0: torch.Tensor, z0_other: t
     return float(gap), float(spread(z_s) / spread(z_t))
 
 
-def part_gap(checkpoint, prompt_rows, frames, k_noise, log) -> list:
-    from flowguard.encoders import get_encoder
+def gap_on_histories(teacher, student, histories: list, embedding, k_noise: int, g: torch.Generator) -> tuple:
+    """Mean (gap, spread) of :func:`distillation_gap` over ``histories`` (Segments of >= 2 frames)."""
+    gaps, spreads = [], []
+    for h in histories:
+        cond = student.make_cond(h, embedding)
+        cond["cfg"] = torch.tensor([teacher.cfg], dtype=torch.float32)
+        z0 = torch.randn(k_noise, student.model.config["latent_dim"], generator=g)
+        z0b = torch.randn(k_noise, student.model.config["latent_dim"], generator=g)
+        gp, sp = distillation_gap(teacher, student, cond, z0, z0b)
+        gaps.append(gp)
+        spreads.append(sp)
+    return float(np.mean(gaps)), float(np.mean(spreads))
+
+
+def _cut(seg_or_clip, every: int, frames: int) -> list:
+    """Two-frame histories every ``every`` frames of a Segment or Clip (its first ``frames``)."""
     from flowguard.protocols import Segment
 
+    jp = getattr(seg_or_clip, "joint_pos")
+    rp = getattr(seg_or_clip, "root_pos")
+    rq = getattr(seg_or_clip, "root_quat_wxyz", None)
+    rq = getattr(seg_or_clip, "root_quat") if rq is None else rq
+    n = min(len(jp), frames)
+    return [Segment(jp[s - 2:s], rp[s - 2:s], rq[s - 2:s], 50.0) for s in range(2, n - 8, every)]
+
+
+def part_gap(checkpoint, prompt_rows, actions, frames, k_noise, log) -> list:
+    """Distillation gap on the student's own rollouts (dev phrasings) and on the real clips'
+    histories (each clip with its first training prompt), against the guided teacher (the one
+    distilled) and the unguided NFE-10 flow."""
+    from flowguard.encoders import get_encoder
+
     from . import load_pretrained
+    from .data import load_clips
     from .rollout import stream
 
     student = load_pretrained("reflow", checkpoint=checkpoint)
+    enc = get_encoder("minilm")
+    rule_of = _rule_of(actions)
+    clips = [c for c in load_clips(kin=student.kin) if c.action in rule_of]
+    jobs = []  # (states, action, prompt, embedding, histories)
+    for (src, action, prompt), e in zip(prompt_rows, enc.encode([p for _, _, p in prompt_rows])):
+        jobs.append(("student", action, prompt, e, _cut(stream(student, e, frames, seed=0), 32, frames)))
+    for c, e in zip(clips, enc.encode([c.prompts[0] for c in clips])):
+        jobs.append(("data", rule_of[c.action], f"{c.name}: {c.prompts[0]}", e, _cut(c, 48, 10 ** 6)[:12]))
     rows = []
-    emb = get_encoder("minilm").encode([p for _, _, p in prompt_rows])
     for teacher_variant in ("guided", "flow"):
         teacher = load_pretrained(teacher_variant, checkpoint=checkpoint)
         g = torch.Generator().manual_seed(0)
-        for (src, action, prompt), e in zip(prompt_rows, emb):
-            seg = stream(student, e, frames, seed=0)
-            gaps, spreads = [], []
-            for s in range(2, frames - 8, 32):  # every 4th primitive of the student's rollout
-                h = Segment(seg.joint_pos[s - 2:s], seg.root_pos[s - 2:s], seg.root_quat_wxyz[s - 2:s], seg.fps)
-                cond = student.make_cond(h, e)
-                cond["cfg"] = torch.tensor([teacher.cfg], dtype=torch.float32)
-                z0 = torch.randn(k_noise, 64, generator=g)
-                z0b = torch.randn(k_noise, 64, generator=g)
-                gp, sp = distillation_gap(teacher, student, cond, z0, z0b)
-                gaps.append(gp)
-                spreads.append(sp)
-            rows.append(dict(part=f"gap_vs_{teacher_variant}", action=action, prompt=prompt, seed=0, signature="",
-                             window_hit="", gap=round(float(np.mean(gaps)), 3), spread=round(float(np.mean(spreads)), 3)))
-            log(f"gap vs {teacher_variant:6s} {action:20s} {prompt[:32]:32s} gap {np.mean(gaps):.2f} "
-                f"spread {np.mean(spreads):.2f}")
+        for states, action, prompt, e, hs in jobs:
+            gp, sp = gap_on_histories(teacher, student, hs, e, k_noise, g)
+            rows.append(dict(part=f"gap_vs_{teacher_variant}_on_{states}", action=action, prompt=prompt, seed=0,
+                             signature="", window_hit="", gap=round(gp, 3), spread=round(sp, 3)))
+            log(f"gap vs {teacher_variant:6s} on {states:7s} {action:20s} {prompt[:40]:40s} gap {gp:.2f} spread {sp:.2f}")
     return rows
 
 
@@ -278,7 +303,8 @@ def main(argv: Optional[list] = None) -> int:
     if "seeds" in args.parts:
         rows += part_seeds(args.checkpoint, prompt_rows, args.variants, args.seeds, args.frames, log)
     if "gap" in args.parts:
-        rows += part_gap(args.checkpoint, [r for r in prompt_rows if r[0] == "dev"], args.frames, args.noise, log)
+        rows += part_gap(args.checkpoint, [r for r in prompt_rows if r[0] == "dev"], args.actions, args.frames,
+                         args.noise, log)
     table = summarise(rows)
     print(table)
     if args.out:

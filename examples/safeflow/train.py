@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data import (STAND_PROMPTS, VAL_CLIPS, default_motions_dir, load_clips, make_windows, read_paraphrases,
-                   stand_pose)
+from .data import (STAND_PROMPTS, VAL_CLIPS, boost, default_motions_dir, load_clips, make_windows, prompt_actions,
+                   read_paraphrases, stand_pose, window_actions)
 from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
@@ -108,6 +108,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rollout-depth", type=int, default=4, help="flow: most primitives sampled before the target one")
     ap.add_argument("--rollout-pool", type=int, default=2048, help="flow: rollout windows per pool refresh")
     ap.add_argument("--rollout-refresh", type=int, default=200, help="flow: steps between pool refreshes")
+    ap.add_argument("--distill-boost", nargs="*", default=(), metavar="ACTION=FACTOR",
+                    help="reflow: multiply the draw weight of these data actions' windows (teacher pairs) and of "
+                         "their prompts (the student's own rollouts), e.g. single_foot_balance=4")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
@@ -316,7 +319,13 @@ def main(argv=None) -> int:
                           lam_sm=args.lam_sm, lam_stab=args.lam_stab, lam_rate=args.lam_rate,
                           lam_lim=args.lam_lim, lim_margin=args.lim_margin)
     cost = PhysicsCost(kin, gcfg)
-    idx = draw(args.reflow_pairs)
+    factors = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.distill_boost)}
+    if factors:  # the distillation's share of the actions the student loses (diagnose_fidelity.py)
+        w_rf = w_tr * torch.from_numpy(boost(window_actions(win, clips)[tr], factors))
+        idx = torch.multinomial(w_rf, args.reflow_pairs, replacement=True)
+        log(f"distillation boost {factors}")
+    else:
+        idx = draw(args.reflow_pairs)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
     cond = {
         "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
@@ -367,7 +376,11 @@ def main(argv=None) -> int:
         # the stand prompts get a fixed share: "stand" is the fallback, and the student's small
         # per-step bias integrates into root drift exactly on those long still rollouts
         stand = np.isin(ids, np.unique(win.prompt_ids[win.stand]))
-        pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) / (~stand).sum())
+        move = np.where(stand, 0.0, 1.0)
+        if factors:
+            pa = prompt_actions(win, clips)
+            move = move * np.array([max(factors.get(a, 1.0) for a in pa.get(int(i), {"stand"})) for i in ids])
+        pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) * move / move.sum())
         rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames, seed=args.seed,
                                 cfg=tuple(args.cfg),
                                 weights=pw / pw.sum())
@@ -398,7 +411,7 @@ def main(argv=None) -> int:
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
                                                           "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
-                                                          "flow_steps", "reflow_pairs", "reflow_steps")}},
+                                                          "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)

@@ -1,0 +1,64 @@
+"""Helpers of the fidelity diagnosis (examples/safeflow/diagnose_fidelity.py) and of the action
+boost of the distillation (data.boost / prompt_actions): analytic answers, no checkpoint."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+from examples.safeflow.data import Windows, boost, prompt_actions, window_actions
+from examples.safeflow.diagnose_fidelity import distillation_gap, window_hit_rate
+
+
+def test_window_hit_rate_counts_the_windows_that_walk():
+    """600 frames: 6 s standing, then 6 s walking at 0.4 m/s. A 300-frame window starting at s
+    walks for s frames: mean speed 0.4 s / 300 >= 0.15 m/s needs s >= 112.5 and >= 0.5 m forward
+    needs s >= 62.5, so of the windows s = 0, 50, ..., 300 exactly 150, 200, 250, 300 walk."""
+    T = 600
+    x = np.where(np.arange(T) < 300, 0.0, (np.arange(T) - 300) * 0.4 / 50)
+    root = np.c_[x, np.zeros(T), np.full(T, 0.8)]
+    quat = np.tile([1.0, 0, 0, 0], (T, 1))
+    rate = window_hit_rate("walk", np.zeros((T, 29)), root, quat, soles=np.zeros((T, 2)))
+    assert rate == 4 / 7
+    # shorter than one window: the whole motion is the one window
+    assert window_hit_rate("walk", np.zeros((200, 29)), root[:200], quat[:200], soles=np.zeros((200, 2))) == 0.0
+
+
+class _ConstantField(torch.nn.Module):
+    """v(z, u) = a - k z (a fake velocity field; CFG 1 -> 1 calls it once per step)."""
+
+    def __init__(self, a, k):
+        super().__init__()
+        self.a, self.k = a, k
+
+    def forward(self, z, u, hist, text, mask=None, hist_mask=None):
+        return self.a - self.k * z
+
+
+def _gen(net, nfe):
+    return SimpleNamespace(model=None, net=net, nfe=nfe, guidance=None)
+
+
+def test_distillation_gap_is_zero_for_a_copy_and_one_over_sqrt2_for_the_mean():
+    a = torch.linspace(-1, 1, 8)
+    cond = {"hist": torch.zeros(1, 2, 56), "text": torch.zeros(1, 384), "cfg": torch.ones(1, 2)}
+    g = torch.Generator().manual_seed(0)
+    z0, z0b = torch.randn(4000, 8, generator=g), torch.randn(4000, 8, generator=g)
+    teacher = _gen(_ConstantField(a, 0.0), 10)  # z1 = z0 + a, exactly, at any NFE
+    gap, spread = distillation_gap(teacher, _gen(_ConstantField(a, 0.0), 1), cond, z0, z0b)
+    assert gap < 1e-6 and abs(spread - 1) < 1e-6
+    # a student that ignores the noise (z1 = a, the teacher's mean): no spread, and its distance
+    # to a teacher sample is |z0| against |z0 - z0'| between two teacher samples: 1 / sqrt(2)
+    gap, spread = distillation_gap(teacher, _gen(_ConstantField(a, 1.0), 1), cond, z0, z0b)
+    assert spread < 1e-6
+    assert abs(gap - 2 ** -0.5) < 0.02
+
+
+def test_boost_and_prompt_actions():
+    assert boost(np.array(["jump", "walk", "stand"]), {"jump": 4}).tolist() == [4, 1, 1]
+    assert boost(np.array([["jump", "walk"], ["walk", "walk"]]), {"jump": 4, "walk": 2}).tolist() == [4, 2]
+    clips = [SimpleNamespace(action="walk"), SimpleNamespace(action="kick")]
+    win = Windows(feat=np.zeros((3, 10, 56)), prompt_ids=np.array([[0, -1], [1, 2], [1, -1]]),
+                  clip_ids=np.array([0, 1, -1]), stand=np.array([False, False, True]), prompts=["a", "b", "c"])
+    assert window_actions(win, clips).tolist() == ["walk", "kick", "stand"]
+    assert prompt_actions(win, clips) == {0: {"walk"}, 1: {"kick", "stand"}, 2: {"kick"}}
