@@ -35,8 +35,20 @@ class _ConstantField(torch.nn.Module):
         return self.a - self.k * z
 
 
-def _gen(net, nfe):
-    return SimpleNamespace(model=None, net=net, nfe=nfe, guidance=None)
+class _CondField(torch.nn.Module):
+    """v = a on conditional rows (mask True or None), 0 on the null-text rows: CFG scale s gives s a."""
+
+    def __init__(self, a):
+        super().__init__()
+        self.a = a
+
+    def forward(self, z, u, hist, text, mask=None, hist_mask=None):
+        on = torch.ones(len(z), 1) if mask is None else mask[:, None].float()
+        return on * self.a + 0 * z
+
+
+def _gen(net, nfe, cfg=(1.0, 1.0)):
+    return SimpleNamespace(model=None, net=net, nfe=nfe, guidance=None, cfg=cfg)
 
 
 def test_distillation_gap_is_zero_for_a_copy_and_one_over_sqrt2_for_the_mean():
@@ -52,6 +64,16 @@ def test_distillation_gap_is_zero_for_a_copy_and_one_over_sqrt2_for_the_mean():
     gap, spread = distillation_gap(teacher, _gen(_ConstantField(a, 1.0), 1), cond, z0, z0b)
     assert spread < 1e-6
     assert abs(gap - 2 ** -0.5) < 0.02
+
+
+def test_distillation_gap_runs_the_teacher_at_its_cfg_and_the_student_at_one():
+    """Teacher at CFG 2 gives z0 + 2a; a student that learnt 2a on its conditional rows matches it
+    only when it runs at the condition's CFG 1 (at the teacher's CFG it would give z0 + 4a)."""
+    a = torch.linspace(-1, 1, 8)
+    cond = {"hist": torch.zeros(1, 2, 56), "text": torch.zeros(1, 384), "cfg": torch.ones(1, 2)}
+    z0, z0b = torch.randn(64, 8), torch.randn(64, 8)
+    gap, spread = distillation_gap(_gen(_CondField(a), 10, (2.0, 2.0)), _gen(_CondField(2 * a), 1), cond, z0, z0b)
+    assert gap < 1e-5 and abs(spread - 1) < 1e-5
 
 
 def test_boost_and_prompt_actions():

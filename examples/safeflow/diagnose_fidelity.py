@@ -179,7 +179,9 @@ def part_seeds(checkpoint, prompt_rows, variants, seeds, frames, log) -> list:
 
 
 def distillation_gap(teacher, student, cond: dict, z0: torch.Tensor, z0_other: torch.Tensor) -> tuple:
-    """(gap, spread) of one condition (batch 1) over K noises: ``z0``, ``z0_other`` (K, D).
+    """(gap, spread) of one condition (batch 1, the student's ``make_cond``) over K noises:
+    ``z0``, ``z0_other`` (K, D). The teacher runs at its own CFG (``teacher.cfg``), the student
+    at the condition's (1 -> 1: the guidance scale is distilled into it).
 
     gap: mean |z_s(z0) - z_t(z0)| / mean |z_t(z0) - z_t(z0_other)|; spread: mean distance of the
     student's samples to their mean / the same for the teacher's (see the module docstring).
@@ -188,8 +190,9 @@ def distillation_gap(teacher, student, cond: dict, z0: torch.Tensor, z0_other: t
 
     K = z0.shape[0]
     c = {k: v.expand(K, *v.shape[1:]) for k, v in cond.items()}
-    z_t = integrate(teacher.model, teacher.net, z0, c, teacher.nfe, teacher.guidance).detach()
-    z_t2 = integrate(teacher.model, teacher.net, z0_other, c, teacher.nfe, teacher.guidance).detach()
+    ct = dict(c, cfg=torch.tensor([list(teacher.cfg)], dtype=torch.float32).expand(K, 2))
+    z_t = integrate(teacher.model, teacher.net, z0, ct, teacher.nfe, teacher.guidance).detach()
+    z_t2 = integrate(teacher.model, teacher.net, z0_other, ct, teacher.nfe, teacher.guidance).detach()
     z_s = integrate(student.model, student.net, z0, c, student.nfe, None).detach()
     gap = (z_s - z_t).norm(dim=1).mean() / (z_t - z_t2).norm(dim=1).mean()
     spread = lambda z: (z - z.mean(0)).norm(dim=1).mean()  # noqa: E731
@@ -201,7 +204,6 @@ def gap_on_histories(teacher, student, histories: list, embedding, k_noise: int,
     gaps, spreads = [], []
     for h in histories:
         cond = student.make_cond(h, embedding)
-        cond["cfg"] = torch.tensor([teacher.cfg], dtype=torch.float32)
         z0 = torch.randn(k_noise, student.model.config["latent_dim"], generator=g)
         z0b = torch.randn(k_noise, student.model.config["latent_dim"], generator=g)
         gp, sp = distillation_gap(teacher, student, cond, z0, z0b)
