@@ -156,7 +156,7 @@ def part_clips_and_vae(gen, actions, parts, log) -> list:
     return rows
 
 
-def part_seeds(checkpoint, prompt_rows, variants, seeds, frames, log) -> list:
+def part_seeds(checkpoint, prompt_rows, variants, seeds, frames, log, cfg=None) -> list:
     from flowguard.encoders import get_encoder
 
     from . import load_pretrained
@@ -165,12 +165,13 @@ def part_seeds(checkpoint, prompt_rows, variants, seeds, frames, log) -> list:
     emb = get_encoder("minilm").encode([p for _, _, p in prompt_rows])
     rows = []
     for variant in variants:
-        gen = load_pretrained(variant, checkpoint=checkpoint)
+        gen = load_pretrained(variant, checkpoint=checkpoint, **({"cfg": tuple(cfg)} if cfg else {}))
+        tag = variant if not cfg or variant == "reflow" else f"{variant}@cfg{cfg[0]:g}-{cfg[1]:g}"
         for (src, action, prompt), e in zip(prompt_rows, emb):
             for seed in seeds:
                 seg = stream(gen, e, frames, seed=seed)
                 m = measure(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz)
-                rows.append(dict(part=f"{variant}:{src}", action=action, prompt=prompt, seed=seed,
+                rows.append(dict(part=f"{tag}:{src}", action=action, prompt=prompt, seed=seed,
                                  signature=int(shows_action(action, m)), window_hit="", **_summary_measures(m)))
                 log(f"{variant:6s} {src:5s} {action:20s} {prompt[:32]:32s} seed {seed} sig {rows[-1]['signature']} "
                     f"single {m.single_support_s:.2f} flight {m.flight_frames} drift {m.drift:.2f} "
@@ -287,6 +288,8 @@ def main(argv: Optional[list] = None) -> int:
                     help="dev phrasings (dev_prompts.tsv) and/or the training prompts of labels.tsv")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--frames", type=int, default=WINDOW_FRAMES)
+    ap.add_argument("--cfg", type=float, nargs=2, default=None, metavar=("START", "END"),
+                    help="seeds: CFG of the flow/guided variants (default: the checkpoint's)")
     ap.add_argument("--noise", type=int, default=16, help="gap: noises per condition")
     ap.add_argument("--out", type=Path, default=None, help="CSV of every row (a .md summary next to it)")
     args = ap.parse_args(argv)
@@ -303,7 +306,7 @@ def main(argv: Optional[list] = None) -> int:
     if "train" in args.prompts:
         prompt_rows += [("train", a, p) for a, p in training_prompts(args.actions)]
     if "seeds" in args.parts:
-        rows += part_seeds(args.checkpoint, prompt_rows, args.variants, args.seeds, args.frames, log)
+        rows += part_seeds(args.checkpoint, prompt_rows, args.variants, args.seeds, args.frames, log, args.cfg)
     if "gap" in args.parts:
         rows += part_gap(args.checkpoint, [r for r in prompt_rows if r[0] == "dev"], args.actions, args.frames,
                          args.noise, log)
