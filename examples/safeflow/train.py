@@ -111,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--distill-boost", nargs="*", default=(), metavar="ACTION=FACTOR",
                     help="reflow: multiply the draw weight of these data actions' windows (teacher pairs) and of "
                          "their prompts (the student's own rollouts), e.g. single_foot_balance=4")
+    ap.add_argument("--distill-boost-scope", choices=["both", "rollouts"], default="both",
+                    help="where --distill-boost acts: teacher pairs and student rollouts, or the rollouts only")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
@@ -320,7 +322,7 @@ def main(argv=None) -> int:
                           lam_lim=args.lam_lim, lim_margin=args.lim_margin)
     cost = PhysicsCost(kin, gcfg)
     factors = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.distill_boost)}
-    if factors:  # the distillation's share of the actions the student loses (diagnose_fidelity.py)
+    if factors and args.distill_boost_scope == "both":  # the actions the student loses (diagnose_fidelity.py)
         w_rf = w_tr * torch.from_numpy(boost(window_actions(win, clips)[tr], factors))
         idx = torch.multinomial(w_rf, args.reflow_pairs, replacement=True)
         log(f"distillation boost {factors}")
@@ -411,7 +413,8 @@ def main(argv=None) -> int:
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
                                                           "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
-                                                          "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost")}},
+                                                          "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
+                                                          "distill_boost_scope")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
