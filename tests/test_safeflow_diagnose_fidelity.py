@@ -4,6 +4,7 @@ boost of the distillation (data.boost / prompt_actions): analytic answers, no ch
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from examples.safeflow.data import Windows, boost, prompt_actions, window_actions
@@ -84,3 +85,13 @@ def test_boost_and_prompt_actions():
                   clip_ids=np.array([0, 1, -1]), stand=np.array([False, False, True]), prompts=["a", "b", "c"])
     assert window_actions(win, clips).tolist() == ["walk", "kick", "stand"]
     assert prompt_actions(win, clips) == {0: {"walk"}, 1: {"kick", "stand"}, 2: {"kick"}}
+
+
+@pytest.mark.parametrize("bad", ["jump", "jump=", "jump=x", "jump=0", "jmup=4"])
+def test_boost_factors_fail_closed(bad, capsys):
+    from examples.safeflow.train import _boost_factors
+
+    assert _boost_factors(["jump=4", "walk=0.5"], {"jump", "walk"}) == {"jump": 4.0, "walk": 0.5}
+    with pytest.raises(SystemExit) as exc:
+        _boost_factors([bad], {"jump", "walk"})
+    assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -40,6 +41,24 @@ def _pick_prompts(pid: np.ndarray, rng) -> np.ndarray:
     """One prompt per window, uniformly among its (-1 padded) prompt ids."""
     n = (pid >= 0).sum(1)
     return pid[np.arange(len(pid)), (rng.random(len(pid)) * n).astype(int)]
+
+
+def _boost_factors(items, known: set) -> dict:
+    """``ACTION=FACTOR`` strings -> {action: factor}; a malformed item, an action the data does
+    not have or a factor <= 0 exits 2 with one line (a typo would otherwise boost nothing)."""
+    out = {}
+    for kv in items:
+        action, sep, value = kv.partition("=")
+        try:
+            factor = float(value) if sep else float("nan")
+        except ValueError:
+            factor = float("nan")
+        if action not in known or not factor > 0:
+            print(f"error: --distill-boost {kv!r}: want ACTION=FACTOR with FACTOR > 0 and ACTION one of "
+                  f"{sorted(known)}", file=sys.stderr)
+            raise SystemExit(2)
+        out[action] = factor
+    return out
 
 
 def history_frames(feat: torch.Tensor) -> tuple:
@@ -133,6 +152,7 @@ def main(argv=None) -> int:
 
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
+    factors = _boost_factors(args.distill_boost, {c.action for c in clips})  # before any training
     extra = read_paraphrases(args.paraphrases) if str(args.paraphrases) != "none" else None
     win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed,
                        onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra)
@@ -321,7 +341,6 @@ def main(argv=None) -> int:
                           lam_sm=args.lam_sm, lam_stab=args.lam_stab, lam_rate=args.lam_rate,
                           lam_lim=args.lam_lim, lim_margin=args.lim_margin)
     cost = PhysicsCost(kin, gcfg)
-    factors = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.distill_boost)}
     if factors and args.distill_boost_scope == "both":  # the actions the student loses (diagnose_fidelity.py)
         w_rf = w_tr * torch.from_numpy(boost(window_actions(win, clips)[tr], factors))
         idx = torch.multinomial(w_rf, args.reflow_pairs, replacement=True)
