@@ -11,14 +11,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .data import (STAND_PROMPTS, VAL_CLIPS, default_motions_dir, load_clips, make_windows, read_paraphrases,
-                   stand_pose)
+from .data import (STAND_PROMPTS, VAL_CLIPS, boost, default_motions_dir, load_clips, make_windows, prompt_actions,
+                   read_paraphrases, stand_pose, window_actions)
 from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
@@ -40,6 +41,24 @@ def _pick_prompts(pid: np.ndarray, rng) -> np.ndarray:
     """One prompt per window, uniformly among its (-1 padded) prompt ids."""
     n = (pid >= 0).sum(1)
     return pid[np.arange(len(pid)), (rng.random(len(pid)) * n).astype(int)]
+
+
+def _boost_factors(items, known: set) -> dict:
+    """``ACTION=FACTOR`` strings -> {action: factor}; a malformed item, an action the data does
+    not have or a factor <= 0 exits 2 with one line (a typo would otherwise boost nothing)."""
+    out = {}
+    for kv in items:
+        action, sep, value = kv.partition("=")
+        try:
+            factor = float(value) if sep else float("nan")
+        except ValueError:
+            factor = float("nan")
+        if action not in known or not factor > 0:
+            print(f"error: --distill-boost {kv!r}: want ACTION=FACTOR with FACTOR > 0 and ACTION one of "
+                  f"{sorted(known)}", file=sys.stderr)
+            raise SystemExit(2)
+        out[action] = factor
+    return out
 
 
 def history_frames(feat: torch.Tensor) -> tuple:
@@ -108,6 +127,11 @@ def main(argv=None) -> int:
     ap.add_argument("--rollout-depth", type=int, default=4, help="flow: most primitives sampled before the target one")
     ap.add_argument("--rollout-pool", type=int, default=2048, help="flow: rollout windows per pool refresh")
     ap.add_argument("--rollout-refresh", type=int, default=200, help="flow: steps between pool refreshes")
+    ap.add_argument("--distill-boost", nargs="*", default=(), metavar="ACTION=FACTOR",
+                    help="reflow: multiply the draw weight of these data actions' windows (teacher pairs) and of "
+                         "their prompts (the student's own rollouts), e.g. single_foot_balance=4")
+    ap.add_argument("--distill-boost-scope", choices=["both", "rollouts"], default="both",
+                    help="where --distill-boost acts: teacher pairs and student rollouts, or the rollouts only")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
@@ -128,6 +152,7 @@ def main(argv=None) -> int:
 
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
+    factors = _boost_factors(args.distill_boost, {c.action for c in clips})  # before any training
     extra = read_paraphrases(args.paraphrases) if str(args.paraphrases) != "none" else None
     win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed,
                        onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra)
@@ -316,7 +341,12 @@ def main(argv=None) -> int:
                           lam_sm=args.lam_sm, lam_stab=args.lam_stab, lam_rate=args.lam_rate,
                           lam_lim=args.lam_lim, lim_margin=args.lim_margin)
     cost = PhysicsCost(kin, gcfg)
-    idx = draw(args.reflow_pairs)
+    if factors and args.distill_boost_scope == "both":  # the actions the student loses (diagnose_fidelity.py)
+        w_rf = w_tr * torch.from_numpy(boost(window_actions(win, clips)[tr], factors))
+        idx = torch.multinomial(w_rf, args.reflow_pairs, replacement=True)
+        log(f"distillation boost {factors}")
+    else:
+        idx = draw(args.reflow_pairs)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
     cond = {
         "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
@@ -367,7 +397,11 @@ def main(argv=None) -> int:
         # the stand prompts get a fixed share: "stand" is the fallback, and the student's small
         # per-step bias integrates into root drift exactly on those long still rollouts
         stand = np.isin(ids, np.unique(win.prompt_ids[win.stand]))
-        pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) / (~stand).sum())
+        move = np.where(stand, 0.0, 1.0)
+        if factors:
+            pa = prompt_actions(win, clips)
+            move = move * np.array([max(factors.get(a, 1.0) for a in pa.get(int(i), {"stand"})) for i in ids])
+        pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) * move / move.sum())
         rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames, seed=args.seed,
                                 cfg=tuple(args.cfg),
                                 weights=pw / pw.sum())
@@ -398,7 +432,8 @@ def main(argv=None) -> int:
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
                                                           "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
-                                                          "flow_steps", "reflow_pairs", "reflow_steps")}},
+                                                          "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
+                                                          "distill_boost_scope")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
