@@ -132,6 +132,9 @@ def main(argv=None) -> int:
                          "their prompts (the student's own rollouts), e.g. single_foot_balance=4")
     ap.add_argument("--distill-boost-scope", choices=["both", "rollouts"], default="both",
                     help="where --distill-boost acts: teacher pairs and student rollouts, or the rollouts only")
+    ap.add_argument("--student-init", choices=["flow", "resumed"], default="flow",
+                    help="reflow: start the student from the flow's weights (default), or with --resume from the "
+                         "resumed checkpoint's student (longer distillation)")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
@@ -373,7 +376,10 @@ def main(argv=None) -> int:
     for p in model.parameters():
         p.requires_grad_(True)
     model.train()
-    model.reflow.load_state_dict(model.flow.state_dict())
+    if args.student_init == "flow" or not args.resume:
+        model.reflow.load_state_dict(model.flow.state_dict())
+    else:
+        log("reflow: the resumed checkpoint's student is trained on (warm start)")
     for p in model.vae.parameters():  # the decoded-future loss reads the VAE, it does not train it
         p.requires_grad_(False)
     pairs = {"z0": z0, "z1": z1, **cond}
@@ -433,7 +439,7 @@ def main(argv=None) -> int:
                                                           "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
-                                                          "distill_boost_scope")}},
+                                                          "distill_boost_scope", "student_init")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
