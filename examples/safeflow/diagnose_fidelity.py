@@ -25,7 +25,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 from typing import Optional
@@ -34,6 +33,7 @@ import numpy as np
 import torch
 
 from .fidelity import HERE, measure, read_prompt_set, shows_action
+from .fidelity_eval import write_rows
 
 ACTIONS = ("single_foot_balance", "dance", "jump_forward", "side_jump")
 WINDOW_FRAMES = 300  # the fidelity rollouts' length (6 s at 50 fps)
@@ -313,13 +313,7 @@ def main(argv: Optional[list] = None) -> int:
     table = summarise(rows)
     print(table)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        keys = list(dict.fromkeys(k for r in rows for k in r))
-        with open(args.out, "w", newline="") as fh:
-            w = csv.DictWriter(fh, keys)
-            w.writeheader()
-            w.writerows(rows)
-        args.out.with_suffix(".md").write_text(table + "\n")
+        write_rows(args.out, rows, table)
     return 0
 
 

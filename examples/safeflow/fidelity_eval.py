@@ -136,16 +136,21 @@ def main(argv=None) -> int:
         gen_kwargs["guidance"] = checkpoint_guidance(args.checkpoint, dict(kv.split("=", 1) for kv in args.guidance))
     rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, args.seed,
                     log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    table = summarise(rows)
+    write_rows(args.out, rows, table)
+    print(table)
+    return 0
+
+
+def write_rows(out: Path, rows: list[dict], table: str) -> None:
+    """Per-rollout rows to ``out`` (CSV, the union of their keys) and ``table`` to the .md beside it."""
+    out.parent.mkdir(parents=True, exist_ok=True)
     keys = list(dict.fromkeys(k for r in rows for k in r))
-    with open(args.out, "w", newline="") as fh:
+    with open(out, "w", newline="") as fh:
         w = csv.DictWriter(fh, keys)
         w.writeheader()
         w.writerows(rows)
-    table = summarise(rows)
-    args.out.with_suffix(".md").write_text(table + "\n")
-    print(table)
-    return 0
+    out.with_suffix(".md").write_text(table + "\n")
 
 
 if __name__ == "__main__":
