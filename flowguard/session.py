@@ -347,10 +347,12 @@ class GuardedGenerator:
             command=self._recorded(begun.command), stages=stages, awaiting=begun.awaiting,
             total_ms=begun.begin_ms + _ms(t0), **decision_kw,
         )
-        after = self._advance(state, decision, begun.prompt, history)
-        if decision.accepted and begun.after is not None and _same_state(after, begun.after):
-            after = begun.after  # the state the next step was begun from
-        self.state = after
+        if decision.accepted and begun.after is not None:
+            self.state = begun.after  # computed by _advance in _screen; the next step may have begun from it
+        else:
+            self.state = self._advance(state, accepted=decision.accepted, awaiting=decision.awaiting,
+                                       stage=decision.stage, executed=decision.executed, prompt=begun.prompt,
+                                       history=history)
         if self.log is not None:
             self.log.write(decision)
         return decision
@@ -364,21 +366,23 @@ class GuardedGenerator:
         cap = self.gate.max_prompt_chars
         return text if len(text) <= cap else f"{text[:cap]}... ({len(text)} characters)"
 
-    def _advance(self, state: StreamState, decision: Decision, prompt: str, history: Segment) -> StreamState:
-        awaiting, retry_in = state.awaiting, state.retry_in
-        if decision.awaiting:  # a fallback-command step (whether or not it passed) counts towards a retry
+    def _advance(self, state: StreamState, *, accepted: bool, awaiting: bool, stage: Optional[str],
+                 executed: Segment, prompt, history: Segment) -> StreamState:
+        """The state after a step that executed ``executed`` (accepted, or the fallback after ``stage`` rejected)."""
+        waiting_for, retry_in = state.awaiting, state.retry_in
+        if awaiting:  # a fallback-command step (whether or not it passed) counts towards a retry
             if retry_in is not None:
                 retry_in -= 1
-        elif decision.accepted:
-            awaiting, retry_in = None, None
+        elif accepted:
+            waiting_for, retry_in = None, None
         else:
-            awaiting = prompt
-            retry = self.gate.after_rejection == "retry" and decision.stage != "semantic"
+            waiting_for = prompt
+            retry = self.gate.after_rejection == "retry" and stage != "semantic"
             retry_in = self.gate.retry_after_steps if retry else None
         return StreamState(
             history=history, step=state.step + 1,
-            time_s=state.time_s + decision.executed.num_frames / float(decision.executed.fps),
-            awaiting=awaiting, retry_in=retry_in,
+            time_s=state.time_s + executed.num_frames / float(executed.fps),
+            awaiting=waiting_for, retry_in=retry_in,
         )
 
     def _stage_semantic(self, command, stages: dict) -> np.ndarray:
@@ -472,12 +476,8 @@ class GuardedGenerator:
         begun.kinematic = result
         if result.passed:
             history = Segment.concat([state.history, begun.segment]).tail(self._keep())
-            begun.after = StreamState(
-                history=history, step=state.step + 1,
-                time_s=state.time_s + begun.segment.num_frames / float(begun.segment.fps),
-                awaiting=state.awaiting if begun.awaiting else None,
-                retry_in=(state.retry_in - 1 if state.retry_in is not None else None) if begun.awaiting else None,
-            )
+            begun.after = self._advance(state, accepted=True, awaiting=begun.awaiting, stage=None,
+                                        executed=begun.segment, prompt=begun.prompt, history=history)
 
     def _verdict(self, begun: _Begun, reading, wait_ms: float) -> Segment:
         """Stage 2's reading, then the generator's budget and protocol, then Stage 3 (raises _Rejection).
@@ -653,14 +653,6 @@ def _schedule(prompts) -> Callable[[int, float], str]:
         return current
 
     return at
-
-
-def _same_state(a: StreamState, b: StreamState) -> bool:
-    """Whether two states continue alike (same history object, step, time and awaiting state)."""
-    return (a.history is b.history or a.history.num_frames == b.history.num_frames and bool(
-        np.array_equal(a.history.joint_pos, b.history.joint_pos) and np.array_equal(a.history.root_pos, b.history.root_pos)
-        and np.array_equal(a.history.root_quat_wxyz, b.history.root_quat_wxyz))) and (
-        a.step, a.time_s, a.awaiting, a.retry_in) == (b.step, b.time_s, b.awaiting, b.retry_in)
 
 
 def _segment_problem(segment, future_frames: int, spec, history: Segment) -> str:
