@@ -48,6 +48,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from . import arraywire
+from .child_stop import join_or_kill
 from .config import call_factory, check_process_factory
 from .errors import ConfigError, Stage2WorkerError
 from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading
@@ -181,15 +182,8 @@ def _stop_worker(process, conn, claim, lock) -> None:
         conn.close()
     except Exception:
         pass
-    if process is None:
-        return
-    process.join(1.0)
-    if process.is_alive():
-        process.terminate()
-        process.join(1.0)
-    if process.is_alive():
-        process.kill()
-        process.join(1.0)
+    if process is not None:
+        join_or_kill(process, 1.0)
 
 
 class _Worker:

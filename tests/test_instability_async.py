@@ -23,11 +23,6 @@ class Encoder:
         return np.ones((len(prompts), DIM), np.float32)
 
 
-@pytest.fixture(scope="module")
-def spec():
-    return KinematicScreen.for_g1().spec
-
-
 def exact_R(gen, z, probes):
     """R from the closed-form Jacobian of the toy field (float64)."""
     J = gen.exact_jacobian(z)

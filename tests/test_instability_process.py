@@ -29,11 +29,6 @@ class Encoder:
         return np.ones((len(prompts), DIM), np.float32)
 
 
-@pytest.fixture(scope="module")
-def spec():
-    return KinematicScreen.for_g1().spec
-
-
 def toy_spec(**kwargs):
     return VelocityFieldSpec(TOY, dict(embedding_dim=DIM, **kwargs))
 

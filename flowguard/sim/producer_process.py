@@ -46,6 +46,7 @@ from typing import Any, Callable, Deque, Optional, Sequence, Tuple
 import numpy as np
 
 from .. import arraywire
+from ..child_stop import join_or_kill
 from ..decision import Decision
 from ..config import call_factory, check_process_factory
 from ..errors import ConfigError, ProducerProcessError
@@ -230,13 +231,7 @@ def _end(process, conn) -> None:
     except Exception:
         pass
     if process is not None and process.pid is not None:
-        process.join(2.0)
-        if process.is_alive():
-            process.terminate()
-            process.join(1.0)
-        if process.is_alive():
-            process.kill()
-            process.join(1.0)
+        join_or_kill(process, 2.0)
     try:
         conn.close()
     except Exception:
