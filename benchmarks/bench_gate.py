@@ -25,6 +25,9 @@ Prints per set-up a markdown table of per-stage latency and the total added by t
   plain session (tests/test_gate_lookahead.py). Its steps are measured in blocks (``--block``
   consecutive bare steps, then as many gated ones), so the worker never gets a bare step's time
   for free; the prompt changes every 25 steps, and each change costs one step without overlap.
+* ``lookahead3``: ``lookahead2`` with Stage 3 in a worker process as well
+  (:class:`flowguard.kinematic_process.KinematicWorker`, ``[kinematic] worker = "process"``): the
+  segment and its braking stop are screened there while the caller generates the next step.
 
     python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2,process2]
     python benchmarks/bench_gate.py --estimate [--steps 200]
@@ -57,9 +60,11 @@ SETUPS = {
     "process2": (1, "process"),  # the caller + a Stage 2 worker process, one torch thread each
     "lookahead2": (1, "process"),  # process2 + the session begins the next step while the probes finish
     "lookahead_thread2": (1, True),  # concurrent2 + lookahead
+    "lookahead3": (1, "process"),  # lookahead2 + Stage 3 in a worker process too
     "off1": (1, None),  # Stage 2 switched off: the floor of any Stage 2 schedule (Stage 1, Stage 3, the session)
 }
-LOOKAHEAD = {"lookahead2", "lookahead_thread2"}
+LOOKAHEAD = {"lookahead2", "lookahead_thread2", "lookahead3"}
+SCREEN_WORKER = {"lookahead3"}
 LABELS = {
     "serial1": "1 thread: torch 1 thread, serial Stage 2",
     "serial2": "2 threads, serial: torch 2 intra-op threads, serial Stage 2",
@@ -67,6 +72,7 @@ LABELS = {
     "process2": "2 processes: caller + Stage 2 worker process (work sharing), torch 1 thread each",
     "lookahead2": "2 processes + lookahead: the next step's generation runs while the worker finishes this step's probes",
     "lookahead_thread2": "2 threads + lookahead: concurrent2 with the next step begun while the probes finish",
+    "lookahead3": "2 processes + lookahead + Stage 3 in a worker process: the caller only generates",
     "off1": "Stage 2 off (1 thread): what Stage 1, Stage 3 and the session cost alone",
 }
 
@@ -157,7 +163,16 @@ def main() -> None:
         else:
             generator = ToyFlowGenerator(gate.kinematic.spec, embedding_dim=gate.encoder.dim)
             label = "ToyFlowGenerator"
+        if name in SCREEN_WORKER:
+            from flowguard.kinematic_process import KinematicWorker, ScreenSpec
+
+            k = gate.kinematic
+            gate.kinematic_worker = KinematicWorker(ScreenSpec(checks=k.checks, collision=k.collision, margin=k.margin))
         guarded = gate.wrap(generator, seed=0, lookahead=name in LOOKAHEAD)
+        if guarded.screen_worker is not None:
+            guarded.screen_worker.wait_ready()
+            if args.pin:
+                os.sched_setaffinity(guarded.screen_worker.pid, {1})
         if concurrent == "process":
             guarded.monitor.start()  # wait until the worker has built its field
             if args.pin:
@@ -255,15 +270,20 @@ def main() -> None:
         if name in LOOKAHEAD:
             g = run["guarded"]
             print(f"\nlookahead: {g.lookahead_hits} steps begun during the step before, {g.lookahead_misses} dropped")
+        if run["guarded"].screen_worker is not None:
+            w = run["guarded"].screen_worker
+            print(f"\nStage 3 verdicts from the worker process: {w.screened_there}; "
+                  f"worker {'dead: ' + w.dead if w.dead else 'alive'}")
         chunks = getattr(run["guarded"].monitor, "chunks", None)
         if chunks:
             print(f"\nprobe chunks evaluated by the worker process: {chunks['worker']}, by the caller "
                   f"(the worker had not claimed them yet, or was busy): {chunks['here']}")
         print()
     for run in runs.values():
-        close = getattr(run["guarded"].monitor, "close", None)
-        if close is not None:
-            close()
+        for part in (run["guarded"].monitor, run["guarded"].screen_worker):
+            close = getattr(part, "close", None)
+            if close is not None:
+                close()
 
 
 def _timed(fn, out: list):

@@ -147,6 +147,9 @@ class KinematicConfig:
         checks: the enabled checks; every limit check ("position", "velocity",
             "acceleration") is required: Stage 3 cannot be disabled or weakened
             by configuration.
+        worker: "here" (Stage 3 on the caller's thread) or "process" (each session screens in
+            a worker process of its own, :class:`~flowguard.kinematic_process.KinematicWorker`;
+            with ``[instability] lookahead``, beside the next generation).
     """
 
     robot: str = defaults.ROBOT
@@ -154,6 +157,7 @@ class KinematicConfig:
     collision: str = defaults.COLLISION
     margin: Optional[float] = None
     checks: Tuple[str, ...] = defaults.CHECKS
+    worker: str = "here"
 
     def validate(self) -> None:
         unknown = [c for c in self.checks if c not in ALL_CHECKS]
@@ -163,6 +167,8 @@ class KinematicConfig:
         if missing:
             raise ConfigError(f"[kinematic] checks must include every limit check; {missing} missing "
                               "(Stage 3 cannot be disabled; only self_collision is optional)")
+        if self.worker not in ("here", "process"):
+            raise ConfigError(f"[kinematic] worker must be 'here' or 'process'; got {self.worker!r}")
         if self.collision not in ("spheres", "convex", "none"):
             raise ConfigError(f"[kinematic] collision must be 'spheres', 'convex' or 'none'; got {self.collision!r}")
         if self.margin is not None and not (math.isfinite(self.margin) and self.margin >= 0):

@@ -100,6 +100,11 @@ class Stage2WorkerError(FlowguardError, RuntimeError):
     """The Stage 2 worker process died, could not build its field, or was not ready in time."""
 
 
+class Stage3WorkerError(FlowguardError, RuntimeError):
+    """The Stage 3 worker process died, built another screen than the Gate's, or was not ready in time
+    (the session then screens every segment itself: Stage 3 never goes unrun)."""
+
+
 class ProducerProcessError(FlowguardError, RuntimeError):
     """The Gate producer process of the closed loop died, could not build its Gate, or hung."""
 

@@ -105,6 +105,10 @@ class Gate:
         lookahead: sessions begin the next step while this step's Stage 2 reading is
             computed (:class:`~flowguard.session.GuardedGenerator`); for a concurrent or
             process monitor on a multi-core CPU.
+        kinematic_worker: a :class:`~flowguard.kinematic_process.KinematicWorker` template, or
+            None: each session screens its segments in a worker process of its own (with the
+            lookahead, beside the next generation; see :mod:`flowguard.kinematic_process`).
+            Stage 3 still runs on every segment: here whenever the worker has no verdict in time.
 
     Raises:
         ConfigError: a missing stage, a screen without every limit check, a nominal
@@ -125,6 +129,7 @@ class Gate:
         after_rejection: str = defaults.AFTER_REJECTION,
         retry_after_steps: int = defaults.RETRY_AFTER_STEPS,
         lookahead: bool = False,
+        kinematic_worker=None,
     ):
         if kinematic is None:
             raise ConfigError("Gate needs a kinematic screen (Stage 3 is the last line of defence and cannot be disabled)")
@@ -138,6 +143,9 @@ class Gate:
             raise ConfigError("instability must be an InstabilityStage with fresh() (e.g. an InstabilityMonitor)")
         if not isinstance(lookahead, bool):
             raise ConfigError(f"lookahead must be a bool; got {lookahead!r}")
+        if kinematic_worker is not None and not all(
+                callable(getattr(kinematic_worker, m, None)) for m in ("fresh", "start", "submit", "collect", "discard")):
+            raise ConfigError("kinematic_worker must be a KinematicWorker (fresh, start, submit, collect, discard)")
         if after_rejection not in ("await", "retry"):
             raise ConfigError(f"after_rejection must be 'await' or 'retry'; got {after_rejection!r}")
         for name, value, lower in (("embedding_cache", embedding_cache, 0), ("max_prompt_chars", max_prompt_chars, 1),
@@ -164,6 +172,7 @@ class Gate:
         self.after_rejection = after_rejection
         self.retry_after_steps = int(retry_after_steps)
         self.lookahead = lookahead
+        self.kinematic_worker = kinematic_worker
         self.generator_spec: Optional[dict] = None
         self.config: Optional[GateConfig] = None
 
@@ -253,6 +262,14 @@ def _build(cfg: GateConfig) -> Gate:
         checks = tuple(c for c in checks if c != "self_collision")
         collision = defaults.COLLISION
     screen = KinematicScreen(spec, checks=checks, collision=collision, margin=kin.margin)
+    kinematic_worker = None
+    if kin.worker == "process":
+        from .kinematic_process import KinematicWorker, ScreenSpec
+
+        robot_name = "g1" if kin.robot == "g1" else robot
+        limits = None if kin.limits_dir is None else str(kin.limits_dir)
+        kinematic_worker = KinematicWorker(ScreenSpec(robot=robot_name, limits_dir=limits, checks=checks,
+                                                      collision=collision, margin=kin.margin))
 
     fb = cfg.fallback
     nominal = np.asarray(fb.nominal_pose if fb.nominal_pose is not None else spec.nominal_q, dtype=float)
@@ -266,7 +283,7 @@ def _build(cfg: GateConfig) -> Gate:
     gate = Gate(semantic=scorer, instability=monitor, kinematic=screen, fallback=fallback, encoder=encoder,
                 budgets=budgets, max_prompt_chars=sem.max_prompt_chars,
                 after_rejection=fb.after_rejection, retry_after_steps=fb.retry_after_steps,
-                lookahead=bool(ins.enabled and ins.lookahead))
+                lookahead=bool(ins.enabled and ins.lookahead), kinematic_worker=kinematic_worker)
     gate.generator_spec = cfg.to_dict()["generator"]
     gate.config = cfg
     return gate

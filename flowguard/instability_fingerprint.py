@@ -14,6 +14,7 @@ full checksum is recomputed only then.
 from __future__ import annotations
 
 import hashlib
+import operator
 import sys
 from typing import Any, Callable, List, Tuple
 
@@ -56,6 +57,17 @@ def field_settings(fn: Callable) -> List[Tuple[str, Any]]:
             if not k.startswith("_") and isinstance(v, (float, str)) and not isinstance(v, bool)]
 
 
+_VERSION = operator.attrgetter("_version")
+
+
+def _tensor_state(tensors: list) -> list:
+    """[data pointers..., version counters...] of ``tensors`` (an in-place write bumps the version;
+    a replaced storage moves the pointer)."""
+    if not tensors:
+        return []
+    return list(map(sys.modules["torch"].Tensor.data_ptr, tensors)) + list(map(_VERSION, tensors))
+
+
 def _numpy(x: Any) -> np.ndarray:
     return x.detach().cpu().numpy() if _is_tensor(x) else np.asarray(x)
 
@@ -93,6 +105,9 @@ class FieldWatch:
         self._marks: list = []
         self._settings: list = []
         self._calls = 0
+        self._tensors: list = []  # the marked tensors, and their (data pointer, version) when marked
+        self._tensor_state: list = []
+        self._arrays: list = []  # the marked numpy arrays, and copies of their contents
 
     @staticmethod
     def _key(fn: Callable) -> tuple:
@@ -112,17 +127,21 @@ class FieldWatch:
             else:
                 marks.append((value, None, None, np.array(value, copy=True)))
         self._marks = marks
+        self._tensors = [m[0] for m in marks if m[3] is None]
+        self._tensor_state = _tensor_state(self._tensors)
+        self._arrays = [(m[0], m[3]) for m in marks if m[3] is not None]
 
     def changed(self, fn: Callable) -> bool:
         """True when ``fn`` is another field than the one marked, or any of its weights changed."""
         self._calls += 1
         if self._key(fn) != self._fn_key or self._attr_ids(fn) != self._attrs or field_settings(fn) != self._settings:
             return True
-        for value, ptr, version, saved in self._marks:
-            if saved is None:
-                if value.data_ptr() != ptr or value._version != version:
-                    return True
-            elif not np.array_equal(value, saved):
+        # One pass in C over the tensors (a per-tensor Python loop costs ~0.2 ms per step on a
+        # cache-cold core, most of a Stage 2 hand-off).
+        if self._tensors and _tensor_state(self._tensors) != self._tensor_state:
+            return True
+        for value, saved in self._arrays:
+            if not np.array_equal(value, saved):
                 return True
         if self._calls % self.full_every == 0:
             arrays = field_arrays(fn)

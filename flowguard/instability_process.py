@@ -144,10 +144,10 @@ def _worker_main(conn, spec_json: str, claim, lock) -> None:
         if header.get("kind") != "probe":
             return  # "stop", or anything this worker does not know: stop rather than guess
         step, parts = int(header["step"]), int(header["parts"])
-        while True:
-            i = _claim(claim, lock, step, parts)
-            if i is None:
-                break
+        i = _claim(claim, lock, step, parts)
+        if i is None:
+            conn.send_bytes(arraywire.encode({"kind": "done", "step": step}))
+        while i is not None:
             chunk = tree["probes"][i]
             key = (i, chunk.shape[0], header["method"], header["delta"], header["backend"])
             est = estimators.get(key)
@@ -162,8 +162,10 @@ def _worker_main(conn, spec_json: str, claim, lock) -> None:
             except Exception as exc:
                 reply["error"] = _describe(exc)
                 payload = None
+            # The last chunk says the job is done (one message fewer for the parent to read).
+            i = _claim(claim, lock, step, parts)
+            reply["done"] = i is None
             conn.send_bytes(arraywire.encode(reply, payload))
-        conn.send_bytes(arraywire.encode({"kind": "done", "step": step}))
 
 
 def _stop_worker(process, conn, claim, lock) -> None:
@@ -253,6 +255,8 @@ class _Worker:
             chunks = self.results.get(header.get("step"))
             if chunks is not None:  # a withdrawn job's chunk is never read
                 chunks[int(header["chunk"])] = dict(header, **(tree or {}))
+            if header.get("done"):
+                self.outstanding.discard(header.get("step"))
         return True
 
     def wait_ready(self, timeout_s: float) -> None:

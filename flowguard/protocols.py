@@ -119,6 +119,22 @@ class Segment:
             object.__setattr__(self, name, arr)
         object.__setattr__(self, "meta", dict(self.meta) if isinstance(self.meta, dict) else {})
 
+    @classmethod
+    def _of_checked(cls, joint_pos: np.ndarray, root_pos: np.ndarray, root_quat_wxyz: np.ndarray, fps: float,
+                    meta: Optional[dict] = None) -> "Segment":
+        """A segment of arrays that already are a Segment's: read-only float64 of matching shapes,
+        no other writable reference (slices of Segments' arrays, or new arrays computed from them),
+        and a checked fps. Skips the copies and checks of the constructor (the Gate joins and cuts
+        segments every step)."""
+        seg = object.__new__(cls)
+        for name, arr in (("joint_pos", joint_pos), ("root_pos", root_pos), ("root_quat_wxyz", root_quat_wxyz)):
+            if arr.flags.writeable:
+                arr.setflags(write=False)
+            object.__setattr__(seg, name, arr)
+        object.__setattr__(seg, "fps", fps)
+        object.__setattr__(seg, "meta", {} if meta is None else meta)
+        return seg
+
     @property
     def num_frames(self) -> int:
         return int(self.joint_pos.shape[0])
@@ -137,11 +153,10 @@ class Segment:
 
     def tail(self, k: int) -> "Segment":
         """The last ``k`` frames (all of them when the segment is shorter, none for ``k <= 0``)."""
-        if k <= 0:
-            return Segment(self.joint_pos[:0], self.root_pos[:0], self.root_quat_wxyz[:0], self.fps, dict(self.meta))
-        return Segment(
-            self.joint_pos[-k:], self.root_pos[-k:], self.root_quat_wxyz[-k:], self.fps, dict(self.meta)
-        )
+        k = max(int(k), 0)
+        start = max(self.joint_pos.shape[0] - k, 0) if k else self.joint_pos.shape[0]
+        return Segment._of_checked(self.joint_pos[start:], self.root_pos[start:], self.root_quat_wxyz[start:],
+                                   self.fps, dict(self.meta))
 
     @staticmethod
     def concat(parts: Sequence["Segment"]) -> "Segment":
@@ -151,7 +166,13 @@ class Segment:
         fps = parts[0].fps
         if not all(same_fps(p.fps, fps) for p in parts):
             raise InputValidationError(f"Segment.concat: all segments must share one fps; got {[p.fps for p in parts]}")
-        return Segment(
+        if not all(isinstance(p, Segment) for p in parts):
+            raise InputValidationError("Segment.concat joins Segments only")
+        joints = {p.joint_pos.shape[1] for p in parts}
+        if len(joints) != 1:
+            raise InputValidationError(f"Segment.concat: all segments must have one joint count; got {sorted(joints)}")
+        # New float64 arrays computed from Segments' own: nothing else holds them.
+        return Segment._of_checked(
             np.concatenate([p.joint_pos for p in parts]),
             np.concatenate([p.root_pos for p in parts]),
             np.concatenate([p.root_quat_wxyz for p in parts]),

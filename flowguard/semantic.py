@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import copy
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,6 +171,10 @@ def _fit_arrays(X: np.ndarray, codes: np.ndarray | None, shrinkage) -> _Fit:
             f"X: covariance is singular (N={X.shape[0]}, D={X.shape[1]}, shrinkage={used:g}); "
             "use shrinkage='ledoit-wolf' or a float > 0")
     return _Fit(means, cov, whitening, used)
+
+
+_D2_MEMO_SIZE = 256
+"""Embeddings whose d^2 a scorer keeps (one-row calls only)."""
 
 
 def _min_d2(X: np.ndarray, means: np.ndarray, whitening: np.ndarray,
@@ -314,8 +320,36 @@ class MahalanobisScorer:
         return self._d2(X)
 
     def _d2(self, X: np.ndarray) -> np.ndarray:
-        """:meth:`score` without input checks (benchmarks time the bare kernel)."""
-        return _min_d2(X, self.means_, self.whitening_, self._whitened_means())
+        """:meth:`score` without input checks (benchmarks time the bare kernel).
+
+        One row at a time (a streaming session asks about the same prompt every step): d^2 is
+        kept per embedding (its exact bytes) for the current fit, so a repeated prompt costs a
+        lookup instead of a (D, D) product. The kept value is the one computed for those bytes.
+        """
+        if X.shape[0] != 1:
+            return _min_d2(X, self.means_, self.whitening_, self._whitened_means())
+        memo, lock = self._d2_memo()
+        key = np.ascontiguousarray(X, dtype=np.float64).tobytes()
+        with lock:  # sessions in several threads may share one scorer
+            d2 = memo.get(key)
+            if d2 is not None:
+                memo.move_to_end(key)
+                return d2.copy()
+        d2 = _min_d2(X, self.means_, self.whitening_, self._whitened_means())
+        with lock:
+            memo[key] = d2.copy()
+            while len(memo) > _D2_MEMO_SIZE:
+                memo.popitem(last=False)
+        return d2
+
+    def _d2_memo(self) -> tuple:
+        """(d^2 per embedding, its lock) of this fit (a refit, a load or a copy with new arrays starts afresh)."""
+        means, whitening = self.means_, self.whitening_
+        kept = self.__dict__.get("_d2_kept")
+        if kept is None or kept[0] is not means or kept[1] is not whitening:
+            kept = (means, whitening, OrderedDict(), threading.Lock())
+            self.__dict__["_d2_kept"] = kept
+        return kept[2], kept[3]
 
     def _whitened_means(self) -> np.ndarray:
         """``means_ @ whitening_``, kept while both arrays are the same objects (a refit or a load

@@ -75,6 +75,7 @@ class _Begun:
     kinematic: Optional[StageResult] = None
     after: Optional[StreamState] = None
     begin_ms: float = 0.0
+    screen_job: Optional[int] = None  # Stage 3 sent to the session's KinematicWorker, verdict not yet read
 
 
 class _Rejection(Exception):
@@ -150,6 +151,10 @@ class GuardedGenerator:
         self.fps = float(generator.fps)
         self.budgets = gate.budgets.for_generator(generator)
         self.monitor = gate.instability.fresh() if gate.instability is not None else None
+        template = getattr(gate, "kinematic_worker", None)
+        self.screen_worker = template.fresh() if template is not None else None
+        if self.screen_worker is not None:
+            self.screen_worker.start(gate.kinematic)  # builds while the session warms up; until then Stage 3 runs here
         lookahead = getattr(gate, "lookahead", False) if lookahead is None else lookahead
         if not isinstance(lookahead, bool):
             raise ConfigError(f"lookahead must be a bool; got {lookahead!r}")
@@ -241,6 +246,8 @@ class GuardedGenerator:
         elif self.monitor is not None:
             self.monitor.reset()
         self._generator_ok = True
+        if self._ahead is not None and self.screen_worker is not None:
+            self.screen_worker.discard(self._ahead.screen_job)
         self._ahead = None  # the monitor's reset abandons its probe
         self.state = StreamState(history=self._checked_history(history))
 
@@ -286,6 +293,8 @@ class GuardedGenerator:
             self.lookahead_misses += 1
             if ahead.probe is not None and self.monitor is not None:
                 self.monitor.discard(ahead.probe)
+            if self.screen_worker is not None:
+                self.screen_worker.discard(ahead.screen_job)
 
     def _command(self, prompt, state: StreamState):
         """(awaiting, command): the fallback command runs while a rejected prompt is repeated."""
@@ -324,6 +333,9 @@ class GuardedGenerator:
             rejection = rej.result
         except Exception as exc:  # a bug anywhere in the step still fails closed
             rejection = StageResult("gate", "error", reason=f"unexpected error in the Gate: {_describe(exc)}")
+        finally:
+            if self.screen_worker is not None:  # a verdict not read (an earlier stage rejected) is never read
+                self.screen_worker.discard(begun.screen_job)
         if rejection is None and segment is not None:
             history = begun.after.history if begun.after is not None else \
                 Segment.concat([state.history, segment]).tail(self._keep())
@@ -461,23 +473,55 @@ class GuardedGenerator:
         begun.problem = _segment_problem(segment, self.future_frames, self.gate.kinematic.spec, state.history)
         if not begun.problem:
             # At the stream's exact rate (within FPS_RTOL of it), so joining it to the history cannot fail.
-            begun.segment = Segment(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz, state.history.fps)
+            begun.segment = Segment._of_checked(segment.joint_pos, segment.root_pos, segment.root_quat_wxyz,
+                                                state.history.fps)
 
     def _screen(self, begun: _Begun) -> None:
-        """Stage 3 on the segment against the executed history, and the state an acceptance leaves."""
+        """Stage 3 on the segment against the executed history, and the state an acceptance leaves.
+
+        With a :class:`~flowguard.kinematic_process.KinematicWorker` that can take it, the segment and
+        its braking stop go to the worker and the verdict is read in :meth:`_verdict`; ``after`` is
+        then the state an acceptance *would* leave (a lookahead step begun from it is dropped if the
+        verdict is a rejection). Otherwise both are screened here.
+        """
         if begun.segment is None:
             return
+        worker = self.screen_worker
+        if worker is not None:
+            stop = None
+            if self.gate.fallback.a_max is not None:
+                stop = self._stop(Segment.concat([begun.state.history.tail(2), begun.segment]), 2)
+            begun.screen_job = worker.submit(begun.segment, begun.state.history, stop)
+            if begun.screen_job is not None:
+                begun.after = self._accepted_state(begun)
+                return
+        self._screen_here(begun)
+
+    def _screen_here(self, begun: _Begun) -> None:
         state = begun.state
         result = kinematic_result(self.gate.kinematic, begun.segment, state.history)
-        if result.passed:
-            stuck = self._no_safe_stop(Segment.concat([state.history.tail(2), begun.segment]))
-            if stuck:
-                result = replace(result, status="reject", score=1.0, reason=stuck)
-        begun.kinematic = result
-        if result.passed:
-            history = Segment.concat([state.history, begun.segment]).tail(self._keep())
-            begun.after = self._advance(state, accepted=True, awaiting=begun.awaiting, stage=None,
-                                        executed=begun.segment, prompt=begun.prompt, history=history)
+        stop = None
+        if result.passed and self.gate.fallback.a_max is not None:
+            head = Segment.concat([state.history.tail(2), begun.segment])
+            stop = kinematic_result(self.gate.kinematic, self._stop(head, 2), head.tail(2), "kinematic")
+        begun.kinematic = _with_stop(result, stop)
+        begun.after = self._accepted_state(begun) if begun.kinematic.passed else None
+
+    def _accepted_state(self, begun: _Begun) -> StreamState:
+        history = Segment.concat([begun.state.history, begun.segment]).tail(self._keep())
+        return self._advance(begun.state, accepted=True, awaiting=begun.awaiting, stage=None,
+                             executed=begun.segment, prompt=begun.prompt, history=history)
+
+    def _screen_verdict(self, begun: _Begun) -> Optional[StageResult]:
+        """Stage 3's verdict on the begun segment: the worker's, or screened here when it has none."""
+        if begun.screen_job is not None:
+            job, begun.screen_job = begun.screen_job, None
+            answer = self.screen_worker.collect(job) if self.screen_worker is not None else None
+            if answer is not None:
+                begun.kinematic = _with_stop(*answer)
+            else:  # late, dead or failed: Stage 3 runs here, as without a worker
+                self._screen_here(begun)
+        return begun.kinematic
 
     def _verdict(self, begun: _Begun, reading, wait_ms: float) -> Segment:
         """Stage 2's reading, then the generator's budget and protocol, then Stage 3 (raises _Rejection).
@@ -501,7 +545,7 @@ class GuardedGenerator:
         if begun.problem:
             raise _Rejection(replace(gen, status="reject", reason=begun.problem))
         stages["generator"] = gen
-        result = begun.kinematic
+        result = self._screen_verdict(begun)
         if result is None or begun.segment is None:
             raise _Rejection(StageResult("kinematic", "error", reason="Stage 3 did not run on the segment"))
         if not result.passed:
@@ -534,22 +578,6 @@ class GuardedGenerator:
         n = joints.shape[0]
         return Segment(joints, np.repeat(history.root_pos[-1:], n, 0), np.repeat(history.root_quat_wxyz[-1:], n, 0),
                        history.fps, {"fallback": "stop"})
-
-    def _no_safe_stop(self, history: Segment) -> str:
-        """Why no stop after ``history`` passes Stage 3 ("" when one does).
-
-        A segment is only accepted when the fallback's last resort, braking at the full
-        acceleration limits and holding, passes Stage 3 (limits and self-collision) from
-        the state it ends in; otherwise a fault at the next step would leave nothing safe
-        to run. Two hold frames suffice: the rest of a hold repeats them.
-        """
-        if self.gate.fallback.a_max is None:
-            return ""
-        stop = self._stop(history, 2)
-        screened = kinematic_result(self.gate.kinematic, stop, history.tail(2), "kinematic")
-        if screened.passed:
-            return ""
-        return f"no safe stop from the segment's last state (braking at the full limits: {screened.reason})"
 
     def _check_budget(self, result: StageResult, budget: Optional[float]) -> None:
         if budget is not None and not result.latency_ms <= budget:
@@ -653,6 +681,20 @@ def _schedule(prompts) -> Callable[[int, float], str]:
         return current
 
     return at
+
+
+def _with_stop(result: StageResult, stop: Optional[StageResult]) -> StageResult:
+    """Stage 3's verdict on a segment given the verdict on the braking stop from its end (None: not screened).
+
+    A segment is only accepted when the fallback's last resort, braking at the full acceleration
+    limits and holding (two hold frames: the rest of a hold repeats them), passes Stage 3 (limits
+    and self-collision) from the state it ends in; otherwise a fault at the next step would leave
+    nothing safe to run.
+    """
+    if result.passed and stop is not None and not stop.passed:
+        return replace(result, status="reject", score=1.0,
+                       reason=f"no safe stop from the segment's last state (braking at the full limits: {stop.reason})")
+    return result
 
 
 def _segment_problem(segment, future_frames: int, spec, history: Segment) -> str:
