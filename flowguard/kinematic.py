@@ -462,7 +462,21 @@ class KinematicScreen:
         return self._convex_flags(q)
 
     def sphere_distances(self, q) -> np.ndarray:
-        """Centre distances of the sphere pairs, ``(T, P)`` m, for ``(T, n)`` joint angles."""
+        """Centre distances of the sphere pairs, ``(T, P)`` m, for ``(T, n)`` joint angles.
+
+        A frame equal to the one before it (a hold, the rest of a braking stop) gets that frame's
+        distances without a second forward kinematics pass (the same angles give the same numbers).
+        """
+        T = q.shape[0]
+        if T > 1:
+            new = np.empty(T, bool)
+            new[0] = True
+            np.any(q[1:] != q[:-1], axis=1, out=new[1:])
+            if not new.all():
+                return self._sphere_distances(q[new])[np.cumsum(new) - 1]
+        return self._sphere_distances(q)
+
+    def _sphere_distances(self, q) -> np.ndarray:
         pin, model, data, qf = self._pin, self._model, self._data, self._q_full
         oMi = data.oMi
         fk = pin.forwardKinematics

@@ -42,6 +42,9 @@ from .protocols import Segment, StageResult
 _IN_FLIGHT = 2
 """Jobs a worker holds at once: the lookahead keeps at most this step's and the next one's."""
 
+_LATE_IN_A_ROW = 3
+"""Late verdicts in a row after which a worker is given up (each one costs a step ``timeout_ms``)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class ScreenSpec:
@@ -185,7 +188,8 @@ class KinematicWorker:
     Args:
         spec: how the worker builds its screen (:class:`ScreenSpec`).
         timeout_ms: how long collecting a verdict waits for the worker before the session
-            screens the segment itself, ms (> 0).
+            screens the segment itself, ms (> 0); after 3 late verdicts in a row the worker is
+            given up (``dead`` says why) and the session screens every segment itself.
         startup_timeout_s: a worker not ready this long after it started is given up (> 0).
         start_method: ``"spawn"`` or ``"forkserver"`` (never ``"fork"``: torch's threads).
 
@@ -219,6 +223,7 @@ class KinematicWorker:
         self._ready = False
         self._jobs = 0
         self._pending: Dict[int, Optional[dict]] = {}  # job -> reply (None until it arrives)
+        self._late = 0  # verdicts in a row that did not come in time
         self._finalizer: Optional[weakref.finalize] = None
 
     def fresh(self) -> "KinematicWorker":
@@ -305,6 +310,12 @@ class KinematicWorker:
             if left <= 0 or not self._drain(left):
                 break
         reply = self._pending.pop(job, None)
+        if reply is None and not self.dead:
+            self._late += 1
+            if self._late >= _LATE_IN_A_ROW:
+                self._fail(f"the Stage 3 worker was late {self._late} times in a row (> {self.timeout_ms:g} ms)")
+            return None
+        self._late = 0
         if reply is None or "results" not in reply:
             return None
         try:

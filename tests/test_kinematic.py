@@ -226,3 +226,16 @@ def test_real_clips_pass_position_screen(g1):
     b = s.check_batch(seqs, 0.02)
     assert b.ok.all(), [f.name for f, ok in zip(files, b.ok) if not ok]
     assert b.joint_limit_violation_rate == 0.0
+
+
+def test_held_frames_get_the_distances_of_their_own_forward_kinematics(g1):
+    # Holds and braking stops repeat frames; the screen computes FK once per distinct run of
+    # frames. Oracle: every frame on its own.
+    col_screen = KinematicScreen(g1, checks=("self_collision",), collision="spheres")
+    rng = np.random.default_rng(5)
+    distinct = g1.nominal_q + rng.uniform(-0.4, 0.4, (4, g1.nominal_q.shape[0]))
+    q = distinct[[0, 0, 1, 2, 2, 2, 3, 1, 1]]  # repeats, and a frame that comes back later
+    got = col_screen.sphere_distances(q)
+    want = np.stack([col_screen.sphere_distances(row[None])[0] for row in q])
+    np.testing.assert_array_equal(got, want)
+    assert not np.array_equal(got[0], got[2])  # the frames do differ

@@ -156,20 +156,20 @@ def test_a_late_or_dead_worker_leaves_nothing_unscreened(spec):
         worker.close()
 
 
-def gate(spec, parts, limits_dir, *, screen_worker, monitor=None, **kw):
+def gate(spec, parts, limits_dir, *, screen_worker, monitor=None, timeout_ms=2000.0, **kw):
     scorer, table = parts
     screen = KinematicScreen(RobotSpec.g1(limits_dir=limits_dir), collision="spheres")
-    worker = KinematicWorker(ScreenSpec(limits_dir=limits_dir, checks=screen.checks), timeout_ms=2000.0) \
+    worker = KinematicWorker(ScreenSpec(limits_dir=limits_dir, checks=screen.checks), timeout_ms=timeout_ms) \
         if screen_worker else None
     return Gate(semantic=scorer, instability=monitor, kinematic=screen, encoder=TableEncoder(table),
                 budgets=StageBudgets(generator_ms=5000.0), kinematic_worker=worker, **kw)
 
 
-def run(spec, parts, limits_dir, *, screen_worker, lookahead, kill_after=None):
+def run(spec, parts, limits_dir, *, screen_worker, lookahead, kill_after=None, stall_after=None, timeout_ms=2000.0):
     dim = parts[1]["walk forward"].shape[0]
     gen = ToyFlowGenerator(spec, embedding_dim=dim, instability=2.0, speed_fraction=0.3)
     monitor = ConcurrentInstabilityMonitor(tau_stab=1e9, method="central-diff", seed=0, parts=1, timeout_ms=5000.0)
-    guarded = gate(spec, parts, limits_dir, screen_worker=screen_worker, monitor=monitor).wrap(
+    guarded = gate(spec, parts, limits_dir, screen_worker=screen_worker, monitor=monitor, timeout_ms=timeout_ms).wrap(
         gen, seed=3, lookahead=lookahead)
     try:
         if guarded.screen_worker is not None:
@@ -178,8 +178,12 @@ def run(spec, parts, limits_dir, *, screen_worker, lookahead, kill_after=None):
         for i, p in enumerate(SCRIPT):
             if kill_after is not None and i == kill_after:
                 os.kill(guarded.screen_worker.pid, signal.SIGKILL)
+            if stall_after is not None and i == stall_after:  # alive but never answers in time
+                os.kill(guarded.screen_worker.pid, signal.SIGSTOP)
             decisions.append(guarded.step(p))
     finally:
+        if stall_after is not None:
+            os.kill(guarded.screen_worker.pid, signal.SIGCONT)
         guarded.monitor.close()
         if guarded.screen_worker is not None:
             guarded.screen_worker.close()
@@ -209,6 +213,18 @@ def test_a_worker_killed_mid_session_changes_no_decision(spec, parts, tight_limi
     there, guarded = run(spec, parts, tight_limits, screen_worker=True, lookahead=True, kill_after=8)
     assert [summary(d) for d in there] == [summary(d) for d in plain]
     assert guarded.screen_worker.dead and 0 < guarded.screen_worker.screened_there < len(SCRIPT)
+
+
+def test_a_stalled_worker_changes_no_decision(spec, parts, tight_limits):
+    plain, _ = run(spec, parts, tight_limits, screen_worker=False, lookahead=False)
+    there, guarded = run(spec, parts, tight_limits, screen_worker=True, lookahead=True, stall_after=14,
+                         timeout_ms=30.0)
+    late = [d for d in plain[14:] if d.stage == "kinematic"]
+    assert late, "the script must keep Stage 3 rejections after the stall"
+    assert [summary(d) for d in there] == [summary(d) for d in plain]
+    worker = guarded.screen_worker
+    assert worker.screened_there <= 14  # nothing came from the stalled worker
+    assert "late 3 times in a row" in worker.dead  # given up: no timeout on every later step
 
 
 def test_the_config_builds_the_worker_and_refuses_unknown_places(tmp_path):
