@@ -238,6 +238,23 @@ class GuardedGenerator:
             if monitor is not None:
                 monitor.reset()
 
+    def close(self) -> None:
+        """Stop this session's worker processes (Stage 2's and Stage 3's), if any; idempotent.
+
+        Their finalizers also stop them when the session is garbage-collected or the interpreter
+        exits; this is for callers that end a session explicitly (``with gate.wrap(g) as s:``).
+        """
+        for part in (self.monitor, self.screen_worker):
+            close = getattr(part, "close", None)
+            if callable(close):
+                close()
+
+    def __enter__(self) -> "GuardedGenerator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def reset(self, history: Optional[Segment] = None) -> None:
         """Start a new session: new history, this session's monitor reset, the generator trusted again."""
         if not self._generator_ok and self.gate.instability is not None:
@@ -505,7 +522,9 @@ class GuardedGenerator:
             head = Segment.concat([state.history.tail(2), begun.segment])
             stop = kinematic_result(self.gate.kinematic, self._stop(head, 2), head.tail(2), "kinematic")
         begun.kinematic = _with_stop(result, stop)
-        begun.after = self._accepted_state(begun) if begun.kinematic.passed else None
+        # A speculative ``after`` (computed when the segment went to the worker) is kept: a lookahead
+        # step begun from it still continues this state.
+        begun.after = (begun.after or self._accepted_state(begun)) if begun.kinematic.passed else None
 
     def _accepted_state(self, begun: _Begun) -> StreamState:
         history = Segment.concat([begun.state.history, begun.segment]).tail(self._keep())

@@ -184,9 +184,9 @@ def run(spec, parts, limits_dir, *, screen_worker, lookahead, kill_after=None, s
     finally:
         if stall_after is not None:
             os.kill(guarded.screen_worker.pid, signal.SIGCONT)
-        guarded.monitor.close()
-        if guarded.screen_worker is not None:
-            guarded.screen_worker.close()
+        guarded.close()  # both workers: Stage 2's thread, Stage 3's process
+    if guarded.screen_worker is not None:
+        assert guarded.screen_worker.dead and not guarded.screen_worker._process.is_alive()
     return decisions, guarded
 
 
