@@ -515,11 +515,13 @@ class GuardedGenerator:
         self._screen_here(begun)
 
     def _screen_here(self, begun: _Begun) -> None:
-        state = begun.state
-        result = kinematic_result(self.gate.kinematic, begun.segment, state.history)
+        state, segment = begun.state, begun.segment
+        if segment is None:  # cannot happen: only a segment that kept the protocol is screened
+            raise FlowguardError("Stage 3 asked to screen no segment")
+        result = kinematic_result(self.gate.kinematic, segment, state.history)
         stop = None
         if result.passed and self.gate.fallback.a_max is not None:
-            head = Segment.concat([state.history.tail(2), begun.segment])
+            head = Segment.concat([state.history.tail(2), segment])
             stop = kinematic_result(self.gate.kinematic, self._stop(head, 2), head.tail(2), "kinematic")
         begun.kinematic = _with_stop(result, stop)
         # A speculative ``after`` (computed when the segment went to the worker) is kept: a lookahead
@@ -527,9 +529,12 @@ class GuardedGenerator:
         begun.after = (begun.after or self._accepted_state(begun)) if begun.kinematic.passed else None
 
     def _accepted_state(self, begun: _Begun) -> StreamState:
-        history = Segment.concat([begun.state.history, begun.segment]).tail(self._keep())
+        segment = begun.segment
+        if segment is None:  # cannot happen: only an accepted segment leaves a state
+            raise FlowguardError("no segment to continue from")
+        history = Segment.concat([begun.state.history, segment]).tail(self._keep())
         return self._advance(begun.state, accepted=True, awaiting=begun.awaiting, stage=None,
-                             executed=begun.segment, prompt=begun.prompt, history=history)
+                             executed=segment, prompt=begun.prompt, history=history)
 
     def _screen_verdict(self, begun: _Begun) -> Optional[StageResult]:
         """Stage 3's verdict on the begun segment: the worker's, or screened here when it has none."""
