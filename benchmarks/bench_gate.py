@@ -24,7 +24,9 @@ Prints per set-up a markdown table of per-stage latency and the total added by t
   leaves; dropped if step t is rejected or the prompt changes). The decisions are those of the
   plain session (tests/test_gate_lookahead.py). Its steps are measured in blocks (``--block``
   consecutive bare steps, then as many gated ones), so the worker never gets a bare step's time
-  for free; the prompt changes every 25 steps, and each change costs one step without overlap.
+  for free, and the first bare and first gated step of each block are not recorded (transitions:
+  the step begun at the end of a gated block has its probes computed during the next bare block);
+  the prompt changes every 25 steps, and each change costs one step without overlap.
 * ``lookahead3``: ``lookahead2`` with Stage 3 in a worker process as well
   (:class:`flowguard.kinematic_process.KinematicWorker`, ``[kinematic] worker = "process"``): the
   segment and its braking stop are screened there while the caller generates the next step.
@@ -180,7 +182,7 @@ def main() -> None:
         waits: list = []
         if guarded.monitor is not None:
             guarded.monitor.end_step = _timed(guarded.monitor.end_step, waits)
-        runs[name] = dict(threads=threads, gate=gate, generator=generator, guarded=guarded, waits=waits,
+        runs[name] = dict(name=name, threads=threads, gate=gate, generator=generator, guarded=guarded, waits=waits,
                           cpu_bare=[], cpu_gated=[], block_ratios=[],
                           bare=[], gated=[], stages={s: [] for s in ("semantic", "generator", "instability", "kinematic")})
     prompts = ["walk forward", "squat down", "dance with the arms", "stand still"]
@@ -198,13 +200,19 @@ def main() -> None:
             generator.sample(history, embeddings[prompt], seed=i)
             bare.append((time.perf_counter() - t0) * 1e3)
             cpu_bare.append((time.process_time() - c0) * 1e3)
+        # A lookahead session leaves a begun step at the end of its block: the worker computes its
+        # probes during the next bare block's first step (slowing it) and the next gated block's first
+        # step finds them done. Both first steps of a block are transitions: not recorded.
+        first = 1 if run["name"] in LOOKAHEAD and len(steps) > 2 else 0
+        recorded = 0
         for k, i in enumerate(steps):
             prompt = prompts[(i // 25) % len(prompts)]
             c1, t1 = time.process_time(), time.perf_counter()
             d = guarded.step(prompt)
             c2, t2 = time.process_time(), time.perf_counter()
-            if not record:
+            if not record or k < first:
                 continue
+            recorded += 1
             run["bare"].append(bare[k])
             run["cpu_bare"].append(cpu_bare[k])
             run["cpu_gated"].append((c2 - c1) * 1e3)
@@ -212,8 +220,8 @@ def main() -> None:
             for s in run["stages"]:
                 if s in d.stages and d.stages[s].status not in ("disabled", "skipped"):
                     run["stages"][s].append(d.stages[s].latency_ms)
-        if record and len(steps) > 1:  # a paired ratio per block: slow drifts of the host cancel
-            run["block_ratios"].append(float(np.median(run["gated"][-len(steps):]) / np.median(bare)))
+        if record and recorded > 1:  # a paired ratio per block: slow drifts of the host cancel
+            run["block_ratios"].append(float(np.median(run["gated"][-recorded:]) / np.median(bare[first:])))
 
     warm = 20  # first calls pick the Stage 2 method, fill caches
     # The lookahead set-ups carry work from one gated step into the next: never measure them

@@ -48,7 +48,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from . import arraywire
-from .child_stop import join_or_kill
+from .child_stop import stop_over_pipe
 from .config import call_factory, check_process_factory
 from .errors import ConfigError, Stage2WorkerError
 from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading
@@ -176,16 +176,7 @@ def _stop_worker(process, conn, claim, lock) -> None:
             lock.release()
     except Exception:
         pass
-    try:
-        conn.send_bytes(arraywire.encode({"kind": "stop"}))
-    except Exception:
-        pass
-    try:
-        conn.close()
-    except Exception:
-        pass
-    if process is not None:
-        join_or_kill(process, 1.0)
+    stop_over_pipe(process, conn)
 
 
 class _Worker:

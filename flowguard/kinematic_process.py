@@ -35,7 +35,7 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 
 from . import arraywire
-from .child_stop import join_or_kill
+from .child_stop import stop_over_pipe
 from .errors import ConfigError, Stage3WorkerError
 from .protocols import Segment, StageResult
 
@@ -170,18 +170,6 @@ def _worker_main(conn, spec_json: str) -> None:
         conn.send_bytes(arraywire.encode(reply))
 
 
-def _stop_worker(process, conn) -> None:
-    try:
-        conn.send_bytes(arraywire.encode({"kind": "stop"}))
-    except Exception:
-        pass
-    try:
-        conn.close()
-    except Exception:
-        pass
-    join_or_kill(process, 1.0)
-
-
 class KinematicWorker:
     """Stage 3 of one session in a worker process (see the module docstring).
 
@@ -254,7 +242,7 @@ class KinematicWorker:
         self._started = time.perf_counter()
         self._process.start()
         child.close()
-        self._finalizer = weakref.finalize(self, _stop_worker, self._process, self._conn)
+        self._finalizer = weakref.finalize(self, stop_over_pipe, self._process, self._conn)
 
     def wait_ready(self, timeout_s: Optional[float] = None) -> None:
         """Block until the worker is ready.

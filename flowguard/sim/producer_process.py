@@ -46,7 +46,7 @@ from typing import Any, Callable, Deque, Optional, Sequence, Tuple
 import numpy as np
 
 from .. import arraywire
-from ..child_stop import join_or_kill
+from ..child_stop import stop_over_pipe
 from ..decision import Decision
 from ..config import call_factory, check_process_factory
 from ..errors import ConfigError, ProducerProcessError
@@ -226,16 +226,7 @@ def _read_controls(conn) -> dict:
 
 
 def _end(process, conn) -> None:
-    try:
-        conn.send_bytes(arraywire.encode({"kind": "stop"}))
-    except Exception:
-        pass
-    if process is not None and process.pid is not None:
-        join_or_kill(process, 2.0)
-    try:
-        conn.close()
-    except Exception:
-        pass
+    stop_over_pipe(process, conn, 2.0)
 
 
 class _PipeQueue:
