@@ -234,7 +234,11 @@ class KinematicWorker:
         """Start the worker (returns at once); its verdicts count only when its screen has ``screen``'s fingerprint."""
         if self._process is not None:
             return
-        self._expected = screen_fingerprint(screen)
+        try:
+            self._expected = screen_fingerprint(screen)
+        except Exception as exc:
+            raise ConfigError(f"a KinematicWorker needs a KinematicScreen-like Gate screen (spec with limits and a "
+                              f"URDF): {_describe(exc)}") from exc
         ctx: Any = multiprocessing.get_context(self.start_method)
         self._conn, child = ctx.Pipe(duplex=True)
         self._process = ctx.Process(target=_worker_main, args=(child, self.spec.to_json()),

@@ -153,6 +153,7 @@ class GuardedGenerator:
         self.monitor = gate.instability.fresh() if gate.instability is not None else None
         template = getattr(gate, "kinematic_worker", None)
         self.screen_worker = template.fresh() if template is not None else None
+        self._screen_worker_warned = False
         if self.screen_worker is not None:
             self.screen_worker.start(gate.kinematic)  # builds while the session warms up; until then Stage 3 runs here
         lookahead = getattr(gate, "lookahead", False) if lookahead is None else lookahead
@@ -504,7 +505,11 @@ class GuardedGenerator:
         if begun.segment is None:
             return
         worker = self.screen_worker
-        if worker is not None:
+        if worker is not None and worker.dead and not self._screen_worker_warned:
+            self._screen_worker_warned = True  # once: a configured worker that cannot help should be seen
+            warnings.warn(f"flowguard: Stage 3 runs on the caller's thread from now on ({worker.dead})",
+                          RuntimeWarning, stacklevel=4)
+        if worker is not None and not worker.dead:
             stop = None
             if self.gate.fallback.a_max is not None:
                 stop = self._stop(Segment.concat([begun.state.history.tail(2), begun.segment]), 2)

@@ -210,15 +210,17 @@ def test_sessions_with_the_worker_decide_as_sessions_without_it(spec, parts, tig
 
 def test_a_worker_killed_mid_session_changes_no_decision(spec, parts, tight_limits):
     plain, _ = run(spec, parts, tight_limits, screen_worker=False, lookahead=False)
-    there, guarded = run(spec, parts, tight_limits, screen_worker=True, lookahead=True, kill_after=8)
+    with pytest.warns(RuntimeWarning, match="Stage 3 runs on the caller's thread from now on"):
+        there, guarded = run(spec, parts, tight_limits, screen_worker=True, lookahead=True, kill_after=8)
     assert [summary(d) for d in there] == [summary(d) for d in plain]
     assert guarded.screen_worker.dead and 0 < guarded.screen_worker.screened_there < len(SCRIPT)
 
 
 def test_a_stalled_worker_changes_no_decision(spec, parts, tight_limits):
     plain, _ = run(spec, parts, tight_limits, screen_worker=False, lookahead=False)
-    there, guarded = run(spec, parts, tight_limits, screen_worker=True, lookahead=True, stall_after=14,
-                         timeout_ms=30.0)
+    with pytest.warns(RuntimeWarning, match="late 3 times in a row"):
+        there, guarded = run(spec, parts, tight_limits, screen_worker=True, lookahead=True, stall_after=14,
+                             timeout_ms=30.0)
     late = [d for d in plain[14:] if d.stage == "kinematic"]
     assert late, "the script must keep Stage 3 rejections after the stall"
     assert [summary(d) for d in there] == [summary(d) for d in plain]
