@@ -266,10 +266,13 @@ def main() -> None:
             print(row("  Stage 2 on the critical path: closing the probe (waiting for the reading)", run["waits"]))
         print(row("gated step (total)", gated, bare))
         if run["block_ratios"]:
+            from flowguard.metrics import bootstrap_interval
+
             br = np.asarray(run["block_ratios"])
             lo, hi = np.percentile(br, [25, 75])
-            print(f"| gated / bare per block of {block} (median of {len(br)} blocks, IQR {lo:.2f}-{hi:.2f}) | | | "
-                  f"{np.median(br):.2f}x |")
+            ci = bootstrap_interval(np.median, br, n_resamples=2000)  # blocks resampled: is <= 1.3x shown?
+            print(f"| gated / bare per block of {block} (median of {len(br)} blocks, IQR {lo:.2f}-{hi:.2f}, "
+                  f"95 % bootstrap CI of the median {ci[0]:.2f}-{ci[1]:.2f}) | | | {np.median(br):.2f}x |")
         print(row("added by the Gate", np.asarray(gated) - np.asarray(bare)))
         # CPU time of this process (all its threads; a Stage 2 worker *process* is not in it): what
         # the generator's core spends per step, whatever the machine's load does to wall time
