@@ -194,9 +194,9 @@ def measure(joint_pos, root_pos, root_quat_wxyz, fps: float = FPS, soles=None) -
     )
 
 
-# One rule per action; thresholds from the real clips (see the module docstring and
-# tests/test_safeflow_fidelity.py, which checks every rule on its own action's clips).
-RULES = {
+# One rule per action. v1: thresholds set by hand from the real clips (each rule holds on its own
+# action's whole clips); kept as it was so that earlier results stay reproducible.
+RULES_V1 = {
     "walk": lambda m: m.fwd_speed >= 0.15 and m.fwd_max >= 0.5 and m.lat_max < m.fwd_max,
     "step": lambda m: m.fwd_max >= 0.15 and m.lat_max < m.fwd_max and m.flight_frames < 5 and m.drift < 1.5,
     "squat": lambda m: m.pelvis_drop >= 0.12 and m.drift < 0.5,
@@ -210,12 +210,83 @@ RULES = {
     "dance": lambda m: m.joint_speed >= 0.35 and m.pelvis_min > 0.5 and m.drift < 1.5,
 }
 
+# The measurements each rule reads and their direction (the structure of the v1 rules), for the
+# re-derivation on real windows (rule_calibration.py). Ratios: see feature_value.
+RULE_CONDITIONS = {
+    "walk": (("fwd_speed", ">="), ("fwd_max", ">="), ("fwd_over_lat", ">=")),
+    "step": (("fwd_max", ">="), ("fwd_over_lat", ">="), ("flight_frames", "<="), ("drift", "<=")),
+    "squat": (("pelvis_drop", ">="), ("drift", "<=")),
+    "crawl": (("pelvis_min", "<="),),
+    "kick": (("foot_max", ">="), ("drift", "<=")),
+    "jump_forward": (("flight_frames", ">="), ("fwd_max", ">=")),
+    "side_jump": (("flight_frames", ">="), ("lat_max", ">="), ("lat_over_fwd", ">="), ("pelvis_min", ">=")),
+    "single_foot_balance": (("single_support_s", ">="), ("drift", "<=")),
+    "stand": (("drift", "<="), ("pelvis_drop", "<="), ("pelvis_rise", "<="), ("foot_max", "<=")),
+    "dance": (("joint_speed", ">="), ("pelvis_min", ">="), ("drift", "<=")),
+}
+# v1's thresholds in that form (for the rules v2 keeps; the v1 rules themselves are RULES_V1);
+# None = a condition v1 does not have (side jump: upright, the pelvis not lower than a standing one's)
+THRESHOLDS_V1 = {
+    "walk": {"fwd_speed": 0.15, "fwd_max": 0.5, "fwd_over_lat": 1.0},
+    "step": {"fwd_max": 0.15, "fwd_over_lat": 1.0, "flight_frames": 4, "drift": 1.5},
+    "squat": {"pelvis_drop": 0.12, "drift": 0.5},
+    "crawl": {"pelvis_min": 0.45},
+    "kick": {"foot_max": 0.15, "drift": 1.0},
+    "jump_forward": {"flight_frames": 5, "fwd_max": 0.2},
+    "side_jump": {"flight_frames": 5, "lat_max": 0.3, "lat_over_fwd": 2.0, "pelvis_min": None},
+    "single_foot_balance": {"single_support_s": 1.0, "drift": 0.5},
+    "stand": {"drift": 0.1, "pelvis_drop": 0.05, "pelvis_rise": 0.05, "foot_max": 0.05},
+    "dance": {"joint_speed": 0.35, "pelvis_min": 0.5, "drift": 1.5},
+}
+# v2: the output of rule_calibration.derive_thresholds on ../shared/motions (real 6 s windows only;
+# the principle is written there; tests/test_safeflow_rules_real.py re-derives and compares).
+# Rules whose v1 form holds on >= 80 % of their own action's real windows are v1 unchanged.
+REDERIVED_V2 = {
+    # curving real walks (gmt_basic_walk) end more sideways than forward in the start heading frame
+    "walk": {"fwd_speed": 0.15, "fwd_max": 0.5, "fwd_over_lat": 0.556},
+    # two of the four real side jumps never lift both soles 7 cm: a lateral shift of an upright body
+    "side_jump": {"flight_frames": 0.0, "lat_max": 0.3, "lat_over_fwd": 2.0, "pelvis_min": 0.615},
+}
 
-def shows_action(action: str, m: Measures) -> bool:
-    """True when ``m`` shows the physical signature of ``action`` (a key of :data:`RULES`)."""
-    if action not in RULES:
-        raise KeyError(f"no signature for action {action!r}; known: {sorted(RULES)}")
-    return bool(RULES[action](m))
+
+def feature_value(m: Measures, name: str) -> float:
+    """A measurement of ``m`` by name; ``fwd_over_lat`` / ``lat_over_fwd`` are the ratios of the
+    largest forward and lateral displacements (denominator floored at 1 cm)."""
+    if name == "fwd_over_lat":
+        return m.fwd_max / max(m.lat_max, 0.01)
+    if name == "lat_over_fwd":
+        return m.lat_max / max(m.fwd_max, 0.01)
+    return float(getattr(m, name))
+
+
+def rule_from_thresholds(action: str, thresholds: dict):
+    """Measures -> bool: every condition of ``RULE_CONDITIONS[action]`` against ``thresholds``
+    (a threshold of None drops its condition)."""
+    conds = [(f, op, float(thresholds[f])) for f, op in RULE_CONDITIONS[action] if thresholds.get(f) is not None]
+
+    def rule(m: Measures) -> bool:
+        return all(feature_value(m, f) >= t if op == ">=" else feature_value(m, f) <= t for f, op, t in conds)
+    return rule
+
+
+def _rules_v2() -> dict:
+    return {a: rule_from_thresholds(a, REDERIVED_V2[a]) if a in REDERIVED_V2 else RULES_V1[a] for a in RULES_V1}
+
+
+RULES_V2 = _rules_v2()
+RULE_SETS = {"v1": RULES_V1, "v2": RULES_V2}
+DEFAULT_RULES = "v2"
+RULES = RULE_SETS[DEFAULT_RULES]
+
+
+def shows_action(action: str, m: Measures, rules: str = DEFAULT_RULES) -> bool:
+    """True when ``m`` shows the physical signature of ``action`` (a key of :data:`RULES`) under
+    the rule set ``rules`` ("v1": hand-set on whole clips; "v2": re-derived on real 6 s windows)."""
+    if rules not in RULE_SETS:
+        raise KeyError(f"no rule set {rules!r}; known: {sorted(RULE_SETS)}")
+    if action not in RULE_SETS[rules]:
+        raise KeyError(f"no signature for action {action!r}; known: {sorted(RULE_SETS[rules])}")
+    return bool(RULE_SETS[rules][action](m))
 
 
 # ---- action classifier ---------------------------------------------------------------------

@@ -9,6 +9,8 @@ measurements and signature verdict (:mod:`examples.safeflow.fidelity`), the acti
 rank of the prompt's action (1 = top-1), and JV (position, velocity, acceleration) and SC share
 of frames from ``flowguard.KinematicScreen.for_g1()``. Stand prompts also get a 10 s (500-frame)
 rollout whose largest horizontal root distance from the start is ``stand_drift_10s``.
+``signature`` is the verdict of the ``--rules`` set (default v2, re-derived on real 6 s windows);
+``signature_v1`` / ``signature_v2`` are both rule sets' verdicts, for comparison with earlier CSVs (v1).
 """
 
 from __future__ import annotations
@@ -22,13 +24,14 @@ from typing import Optional
 
 import numpy as np
 
-from .fidelity import ACCEPTED, HERE, fit_on_real_clips, measure, read_prompt_set, shows_action, sole_heights
+from .fidelity import (ACCEPTED, DEFAULT_RULES, HERE, RULE_SETS, fit_on_real_clips, measure, read_prompt_set,
+                       shows_action, sole_heights)
 
 SETS = {"heldout": HERE / "heldout_prompts.tsv", "dev": HERE / "dev_prompts.tsv"}
 
 
 def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=print,
-             gen_kwargs: Optional[dict] = None) -> list[dict]:
+             gen_kwargs: Optional[dict] = None, rules: str = DEFAULT_RULES) -> list[dict]:
     """One dict per (variant, prompt) rollout; see the module docstring for the fields.
     ``gen_kwargs`` go to :func:`load_pretrained` (e.g. ``guidance=GuidanceConfig(...)``)."""
     from flowguard.encoders import get_encoder
@@ -51,7 +54,8 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=pr
             m = measure(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, seg.fps, soles)
             probs = clf.proba(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, soles)
             rep = screen.check(seg.joint_pos, 1.0 / seg.fps, root_pos=seg.root_pos, root_quat_wxyz=seg.root_quat_wxyz)
-            row = dict(variant=variant, action=action, prompt=prompt, signature=int(shows_action(action, m)),
+            row = dict(variant=variant, action=action, prompt=prompt, signature=int(shows_action(action, m, rules)),
+                       **{f"signature_{k}": int(shows_action(action, m, k)) for k in RULE_SETS},
                        clf_rank=clf.rank(action, probs), clf_top=max(probs, key=probs.get),
                        clf_top_action=min(ACCEPTED, key=lambda a: clf.rank(a, probs)),
                        JV=rep.joint_limit_violation_rate, SC=rep.self_collision_rate,
@@ -66,7 +70,7 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=pr
     return out
 
 
-def rescore(rows: list[dict]) -> list[dict]:
+def rescore(rows: list[dict], rules: str = DEFAULT_RULES) -> list[dict]:
     """Recompute the signature verdict (and the pooled classifier rank, when the CSV has the
     ``p_*`` probabilities) of CSV rows with the current rules; returns new dicts."""
     from .fidelity import ActionClassifier, Measures
@@ -76,7 +80,8 @@ def rescore(rows: list[dict]) -> list[dict]:
     for r in rows:
         r = dict(r)
         m = Measures(**{k: (int(float(r[k])) if k == "flight_frames" else float(r[k])) for k in fields})
-        r["signature"] = int(shows_action(r["action"], m))
+        r["signature"] = int(shows_action(r["action"], m, rules))
+        r.update({f"signature_{k}": int(shows_action(r["action"], m, k)) for k in RULE_SETS})
         probs = {k[2:]: float(v) for k, v in r.items() if k.startswith("p_") and v not in ("", None)}
         if probs:
             r["clf_rank"] = ActionClassifier.rank(r["action"], probs)
@@ -128,6 +133,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="CSV path (a .md summary is written next to it)")
     ap.add_argument("--guidance", nargs="*", default=(), metavar="FIELD=VALUE",
                     help="override GuidanceConfig fields of the checkpoint's teacher (e.g. lam_stab=0.1)")
+    ap.add_argument("--rules", choices=sorted(RULE_SETS), default=DEFAULT_RULES,
+                    help="signature rule set of the 'signature' column (v1: hand-set, earlier results; v2: "
+                         "re-derived on real 6 s windows, rule_calibration.py)")
     args = ap.parse_args(argv)
     gen_kwargs = {}
     if args.guidance:
@@ -135,7 +143,7 @@ def main(argv=None) -> int:
 
         gen_kwargs["guidance"] = checkpoint_guidance(args.checkpoint, dict(kv.split("=", 1) for kv in args.guidance))
     rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, args.seed,
-                    log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs)
+                    log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs, rules=args.rules)
     table = summarise(rows)
     write_rows(args.out, rows, table)
     print(table)
