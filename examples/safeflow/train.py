@@ -135,9 +135,18 @@ def main(argv=None) -> int:
     ap.add_argument("--student-init", choices=["flow", "resumed"], default="flow",
                     help="reflow: start the student from the flow's weights (default), or with --resume from the "
                          "resumed checkpoint's student (longer distillation)")
+    ap.add_argument("--continue-flow", action="store_true",
+                    help="with --resume: keep the VAE (and its normalisation) but train the resumed flow for "
+                         "--flow-steps more steps (warm start), then the student as usual")
+    ap.add_argument("--flow-lr", type=float, default=5e-4, help="flow: peak learning rate (one-cycle)")
+    ap.add_argument("--rollout-start", type=float, default=0.5,
+                    help="flow: fraction of the flow steps after which rollout rows enter the batches")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
+    if args.continue_flow and not args.resume:
+        print("error: --continue-flow needs --resume (a checkpoint whose VAE is kept)", file=sys.stderr)
+        raise SystemExit(2)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
         args.student_rollouts = min(args.student_rollouts, 256)
@@ -178,13 +187,16 @@ def main(argv=None) -> int:
         ck = torch.load(args.resume, map_location="cpu", weights_only=True)
         model = SafeFlowModel(**ck["config"])
         model.load_state_dict(ck["state_dict"])
-        args.vae_steps = args.flow_steps = 0
+        args.vae_steps = 0
+        if not args.continue_flow:
+            args.flow_steps = 0
         old = args.resume.parent / "loss_curves.json"
         if old.exists():  # keep the VAE and flow curves of the run being resumed
             with open(old) as fh:
                 curves.update({k: (v["train"], [tuple(x) for x in v["val"]])
                                for k, v in json.load(fh).items() if k != "reflow"})
-        log(f"resumed VAE and flow from {args.resume}")
+        log(f"resumed VAE and flow from {args.resume}" + (f"; the flow trains {args.flow_steps} more steps"
+                                                              if args.continue_flow else ""))
     else:
         model.feat_mean.copy_(ftr.reshape(-1, 56).mean(0))
         model.feat_std.copy_(ftr.reshape(-1, 56).std(0).clamp_min(1e-3))
@@ -323,7 +335,7 @@ def main(argv=None) -> int:
         """Rows of this batch taken from the rollout pool: 0 in the first half, then ramped to the share."""
         if pool is None:
             return 0
-        step, half = rollout_state["step"], args.flow_steps // 2
+        step, half = rollout_state["step"], int(args.flow_steps * args.rollout_start)
         if step < half:
             return 0
         if rollout_state["pool"] is None or (step - half) % args.rollout_refresh == 0:
@@ -336,7 +348,7 @@ def main(argv=None) -> int:
         ramp = min(1.0, (step - half + 1) / max(1, (args.flow_steps - half) // 2))
         return int(round(args.batch * args.rollout_share * ramp))
 
-    flow_train(model.flow, args.flow_steps, 5e-4, flow_batch, "flow")
+    flow_train(model.flow, args.flow_steps, args.flow_lr, flow_batch, "flow_continued" if args.continue_flow else "flow")
 
     # ---- physics-aware reflow --------------------------------------------------------------
     model.eval()
@@ -439,7 +451,8 @@ def main(argv=None) -> int:
                                                           "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
-                                                          "distill_boost_scope", "student_init")}},
+                                                          "distill_boost_scope", "student_init",
+                                                          "continue_flow", "flow_lr", "rollout_start")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
