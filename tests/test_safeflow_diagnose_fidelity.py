@@ -95,3 +95,14 @@ def test_boost_factors_fail_closed(bad, capsys):
     with pytest.raises(SystemExit) as exc:
         _boost_factors([bad], {"jump", "walk"})
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv", [["--continue-flow"], ["--fresh-flow"],
+                                  ["--continue-flow", "--fresh-flow", "--resume", "x.pt"]])
+def test_flow_retraining_options_fail_closed(argv, capsys):
+    """Keeping the VAE needs a checkpoint to keep it from, and one way of training its flow."""
+    from examples.safeflow.train import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -124,6 +124,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rollout-share", type=float, default=0.75,
                     help="flow: largest share of each batch from the model's own rollouts (ramped in over the "
                          "second half of the flow steps; 0 = ground-truth histories only)")
+    ap.add_argument("--rollout-cfg", type=float, nargs=2, default=None, metavar=("START", "END"),
+                    help="flow: CFG of the rollout-pool sampler (default --cfg; the shipped flow was trained with 5 3)")
     ap.add_argument("--rollout-depth", type=int, default=4, help="flow: most primitives sampled before the target one")
     ap.add_argument("--rollout-pool", type=int, default=2048, help="flow: rollout windows per pool refresh")
     ap.add_argument("--rollout-refresh", type=int, default=200, help="flow: steps between pool refreshes")
@@ -138,14 +140,21 @@ def main(argv=None) -> int:
     ap.add_argument("--continue-flow", action="store_true",
                     help="with --resume: keep the VAE (and its normalisation) but train the resumed flow for "
                          "--flow-steps more steps (warm start), then the student as usual")
+    ap.add_argument("--fresh-flow", action="store_true",
+                    help="with --resume: keep the VAE and its statistics, train a new velocity field of --layers / "
+                         "--d-model from scratch for --flow-steps (and the student from it)")
+    ap.add_argument("--d-model", type=int, default=128, help="velocity field width (new models / --fresh-flow)")
     ap.add_argument("--flow-lr", type=float, default=5e-4, help="flow: peak learning rate (one-cycle)")
     ap.add_argument("--rollout-start", type=float, default=0.5,
                     help="flow: fraction of the flow steps after which rollout rows enter the batches")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
     args = ap.parse_args(argv)
-    if args.continue_flow and not args.resume:
-        print("error: --continue-flow needs --resume (a checkpoint whose VAE is kept)", file=sys.stderr)
+    if (args.continue_flow or args.fresh_flow) and not args.resume:
+        print("error: --continue-flow / --fresh-flow need --resume (a checkpoint whose VAE is kept)", file=sys.stderr)
+        raise SystemExit(2)
+    if args.continue_flow and args.fresh_flow:
+        print("error: --continue-flow and --fresh-flow exclude each other", file=sys.stderr)
         raise SystemExit(2)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
@@ -179,16 +188,28 @@ def main(argv=None) -> int:
     draw = lambda n: torch.multinomial(w_tr, n, replacement=True)  # noqa: E731
 
     curves = {}
-    model = SafeFlowModel(layers=args.layers, adaln=not args.legacy,
+    model = SafeFlowModel(layers=args.layers, d_model=args.d_model, adaln=not args.legacy,
                           text_bank=len(win.prompts) if args.text_tau > 0 else 0, text_tau=args.text_tau or 0.05)
     feat = torch.from_numpy(win.feat)
     ftr = feat[torch.from_numpy(tr)]
     if args.resume:
         ck = torch.load(args.resume, map_location="cpu", weights_only=True)
-        model = SafeFlowModel(**ck["config"])
-        model.load_state_dict(ck["state_dict"])
+        if args.fresh_flow:  # the resumed VAE and statistics, a new field (its text buffers copied)
+            old = SafeFlowModel(**ck["config"])
+            old.load_state_dict(ck["state_dict"])
+            model = SafeFlowModel(**{**ck["config"], "layers": args.layers, "d_model": args.d_model})
+            model.vae.load_state_dict(old.vae.state_dict())
+            for name in ("feat_mean", "feat_std", "z_mean", "z_std", "stand_pose"):
+                getattr(model, name).copy_(getattr(old, name))
+            for net in (model.flow, model.reflow):
+                net.text_mean.copy_(old.flow.text_mean)
+                if net.text_bank is not None:
+                    net.text_bank.copy_(old.flow.text_bank)
+        else:
+            model = SafeFlowModel(**ck["config"])
+            model.load_state_dict(ck["state_dict"])
         args.vae_steps = 0
-        if not args.continue_flow:
+        if not (args.continue_flow or args.fresh_flow):
             args.flow_steps = 0
         old = args.resume.parent / "loss_curves.json"
         if old.exists():  # keep the VAE and flow curves of the run being resumed
@@ -196,7 +217,7 @@ def main(argv=None) -> int:
                 curves.update({k: (v["train"], [tuple(x) for x in v["val"]])
                                for k, v in json.load(fh).items() if k != "reflow"})
         log(f"resumed VAE and flow from {args.resume}" + (f"; the flow trains {args.flow_steps} more steps"
-                                                              if args.continue_flow else ""))
+                                                              if args.continue_flow else "; a new flow" if args.fresh_flow else ""))
     else:
         model.feat_mean.copy_(ftr.reshape(-1, 56).mean(0))
         model.feat_std.copy_(ftr.reshape(-1, 56).std(0).clamp_min(1e-3))
@@ -328,7 +349,8 @@ def main(argv=None) -> int:
     if args.rollout_share > 0 and args.flow_steps > 0:
         usable = tr.copy()
         starts = {d: chain_starts(win, usable, d) for d in range(1, args.rollout_depth + 1)}
-        pool = RolloutPool(model, kin, fn, win.prompt_ids, emb, starts, win.weight, fps=50.0, cfg=tuple(args.cfg))
+        pool = RolloutPool(model, kin, fn, win.prompt_ids, emb, starts, win.weight, fps=50.0,
+                            cfg=tuple(args.rollout_cfg or args.cfg))
         log("rollout chains: " + ", ".join(f"depth {d}: {len(v)}" for d, v in starts.items()))
 
     def rollout_rows() -> int:
@@ -452,7 +474,8 @@ def main(argv=None) -> int:
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init",
-                                                          "continue_flow", "flow_lr", "rollout_start")}},
+                                                          "continue_flow", "fresh_flow", "flow_lr", "rollout_start",
+                                                          "rollout_cfg")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
