@@ -152,3 +152,31 @@ def test_stand_prompt_stays_put_for_10_s(start, variant):
     drift = np.linalg.norm(seg.root_pos[:, :2] - h.root_pos[-1, :2], axis=1).max()
     assert drift < STAND_DRIFT_M[variant], f"{variant} 'stand' from {start} drifted {drift:.3f} m in 10 s"
     assert abs(seg.root_pos[-1, 2] - h.root_pos[-1, 2]) < 0.05
+
+
+def test_rescore_recomputes_both_rule_sets_from_stored_measurements(tmp_path):
+    # A stored row of a side step without flight (upright, 0.5 m sideways): v2 (real side jumps
+    # do not all leave the floor) shows the action, v1 (flight >= 5 frames) does not.
+    import csv
+
+    from examples.safeflow import fidelity_eval
+    from examples.safeflow.fidelity import Measures
+
+    m = dict(duration=6.0, fwd_max=0.05, fwd_speed=0.0, lat_max=0.5, drift=0.5, pelvis_start=0.78,
+             pelvis_drop=0.03, pelvis_min=0.75, pelvis_rise=0.01, flight_frames=0, foot_max=0.1,
+             single_support_s=0.3, joint_speed=0.4)
+    assert set(m) == set(Measures.__dataclass_fields__)
+    row = dict(variant="reflow", action="side_jump", prompt="hop to the left", signature=0, clf_rank=2, JV=0.0,
+               SC=0.0, step_ms=5.0, **m)
+    src = tmp_path / "old.csv"
+    with open(src, "w", newline="") as fh:
+        w = csv.DictWriter(fh, list(row))
+        w.writeheader()
+        w.writerow(row)
+    for rules, want in (("v2", 1), ("v1", 0)):
+        out = tmp_path / f"new_{rules}.csv"
+        assert fidelity_eval.main(["--rescore", str(src), "--rules", rules, "--out", str(out)]) == 0
+        with open(out, newline="") as fh:
+            (got,) = list(csv.DictReader(fh))
+        assert int(got["signature"]) == want and int(got["signature_v1"]) == 0 and int(got["signature_v2"]) == 1
+        assert "side_jump | " in out.with_suffix(".md").read_text()

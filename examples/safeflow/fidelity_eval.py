@@ -2,6 +2,10 @@
 
     python -m examples.safeflow.fidelity_eval --set heldout --out examples/safeflow/results/fidelity_after.csv
     python -m examples.safeflow.fidelity_eval --set dev --variants reflow --checkpoint /tmp/run/safeflow.pt
+    python -m examples.safeflow.fidelity_eval --rescore examples/safeflow/results/fidelity_after.csv --out X.csv
+
+``--rescore CSV`` generates nothing: it recomputes the signature columns of stored rows (they carry
+every measurement) under the current rules, e.g. earlier v1 results under v2.
 
 Every rollout is streamed from the generator's own ``initial_history()`` (as
 ``python -m examples.safeflow.rollout``) for ``--frames`` frames. Columns: the physical
@@ -131,12 +135,21 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--out", type=Path, required=True, help="CSV path (a .md summary is written next to it)")
+    ap.add_argument("--rescore", type=Path, default=None, metavar="CSV",
+                    help="re-score the rows of an earlier CSV under --rules instead of generating")
     ap.add_argument("--guidance", nargs="*", default=(), metavar="FIELD=VALUE",
                     help="override GuidanceConfig fields of the checkpoint's teacher (e.g. lam_stab=0.1)")
     ap.add_argument("--rules", choices=sorted(RULE_SETS), default=DEFAULT_RULES,
                     help="signature rule set of the 'signature' column (v1: hand-set, earlier results; v2: "
                          "re-derived on real 6 s windows, rule_calibration.py)")
     args = ap.parse_args(argv)
+    if args.rescore is not None:
+        with open(args.rescore, newline="") as fh:
+            rows = rescore(list(csv.DictReader(fh)), args.rules)
+        table = summarise(rows)
+        write_rows(args.out, rows, table)
+        print(table)
+        return 0
     gen_kwargs = {}
     if args.guidance:
         from . import checkpoint_guidance
