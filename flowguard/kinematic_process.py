@@ -5,7 +5,9 @@ taken only after step t + 1 has been generated. :class:`KinematicWorker` uses th
 generator returns step t's segment, the session sends it (with the executed frames before it and
 the braking stop from its end, both screens of Stage 3) to a worker process holding its own copy
 of the kinematic screen, and begins step t + 1 at once; the verdict is collected when step t is
-finished. The generator's core no longer spends a millisecond per step on Stage 3.
+finished. The generator's core then only builds the stop and hands the job over (measured on the
+reference G1 generator: 0.3-0.6 ms of the caller's CPU saved per step, docs/sim.md); it pays where a
+core is free for the worker.
 
 **Stage 3 always runs.** The worker only moves where it runs. Whenever its answer is not there in
 time (not started yet, late, dead, busy, or its screen differs from the Gate's), the session
@@ -89,8 +91,9 @@ def screen_fingerprint(screen) -> str:
 
     Its class, checks, collision model and margin; the robot's joint names and every limit
     array; the sphere model (radii, pairs, offsets, margin) when it has one; and the bytes of
-    the URDF its kinematics are loaded from. Two screens with one fingerprint give the same
-    verdict on the same frames.
+    the URDF its kinematics are loaded from (the convex model's meshes are read from the paths the
+    URDF names, on the same machine). Two screens with one fingerprint give the same verdict on the
+    same frames.
     """
     h = hashlib.blake2b(digest_size=16)
     kind = type(screen)
