@@ -141,3 +141,25 @@ def test_a_short_soak_keeps_the_python_heap_flat():
     grown = int(out.stdout.strip().splitlines()[-1])
     # A leaked 8x29 segment per step alone would be ~0.7 MB over 300 steps.
     assert grown < 250_000, f"Python heap grew by {grown / 1e3:.0f} kB over 300 steps"
+
+
+def test_joined_and_cut_segments_are_private_read_only_float64_and_refuse_a_mixed_join():
+    # Segment.concat / tail skip the constructor's copies: what they return must still be what a
+    # constructed Segment is (read-only float64, no view of a caller's writable buffer).
+    from flowguard.errors import InputValidationError
+    from flowguard.protocols import Segment
+
+    buf = np.arange(2 * 29, dtype=np.float32).reshape(2, 29)
+    a = Segment(buf, np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), 50.0)
+    buf[:] = -1.0  # the caller's buffer changes after construction
+    b = Segment.concat([a, a.tail(1)])
+    for seg in (b, b.tail(2), b.tail(0), b.tail(99)):
+        assert seg.joint_pos.dtype == np.float64 and not seg.joint_pos.flags.writeable
+        assert not seg.root_pos.flags.writeable and not seg.root_quat_wxyz.flags.writeable
+    assert b.num_frames == 3 and b.tail(0).num_frames == 0 and b.tail(99).num_frames == 3
+    np.testing.assert_array_equal(b.joint_pos[2], np.arange(29, 58))  # not the caller's -1s
+    with pytest.raises(ValueError):
+        b.joint_pos[0, 0] = 1.0
+    other = Segment(np.zeros((1, 12)), np.zeros((1, 3)), np.tile([1.0, 0, 0, 0], (1, 1)), 50.0)
+    with pytest.raises(InputValidationError, match="one joint count"):
+        Segment.concat([a, other])

@@ -451,3 +451,22 @@ def test_a_refit_scorer_scores_with_its_new_means_not_the_kept_whitened_ones():
     fresh = MahalanobisScorer(shrinkage=0.1).fit(second)
     np.testing.assert_array_equal(scorer.score(probe), fresh.score(probe))
     assert not np.allclose(scorer.score(probe), before)
+
+
+def test_the_kept_d2_of_one_embedding_is_the_kernels_and_a_refit_never_reuses_it():
+    # One-row calls keep d^2 per embedding (a stream asks about the same prompt every step).
+    rng = np.random.default_rng(7)
+    first, second = rng.standard_normal((200, 6)), 3.0 + 2.0 * rng.standard_normal((200, 6))
+    rows = rng.standard_normal((4, 6))
+    scorer = MahalanobisScorer(shrinkage=0.1).fit(first)
+    batch = scorer.score(rows)  # several rows: the kernel, nothing kept
+    once = [scorer.score(r[None])[0] for r in rows]
+    again = [scorer.score(r[None])[0] for r in rows]  # served from what was kept
+    np.testing.assert_array_equal(once, batch)
+    np.testing.assert_array_equal(again, batch)
+    kept = scorer.score(rows[:1])
+    kept[0] = -1.0  # a caller writing into the result cannot change what is kept
+    assert scorer.score(rows[:1])[0] == batch[0]
+    scorer.fit(second)
+    fresh = MahalanobisScorer(shrinkage=0.1).fit(second)
+    np.testing.assert_array_equal([scorer.score(r[None])[0] for r in rows], fresh.score(rows))
