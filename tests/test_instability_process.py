@@ -257,3 +257,30 @@ def test_the_toml_worker_key_builds_the_monitor_from_the_generator_factory():
         Gate.from_config({**off, "instability": {"worker": "process"}})
     with pytest.raises(ConfigError, match="worker"):
         Gate.from_config({**off, "instability": {"worker": "gpu"}})
+
+
+def test_the_field_watch_sees_in_place_writes_and_replaced_storage_of_torch_weights():
+    # The watch decides, every step, whether the worker's copy may be stale: an optimiser step or a
+    # load_state_dict writes in place (version counter), `.data =` swaps the storage (pointer).
+    torch = pytest.importorskip("torch")
+    from flowguard.instability_fingerprint import FieldWatch
+
+    class Field(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 4))
+
+        def velocity(self, z, u, cond=None):
+            return self.net(z)
+
+    field = Field()
+    watch = FieldWatch()
+    watch.mark(field.velocity)
+    assert not watch.changed(field.velocity)
+    with torch.no_grad():
+        field.net[2].bias.add_(1e-3)  # in place: same storage, new version
+    assert watch.changed(field.velocity)
+    watch.mark(field.velocity)
+    assert not watch.changed(field.velocity)
+    field.net[0].weight.data = torch.zeros(8, 4)  # a new storage
+    assert watch.changed(field.velocity)
