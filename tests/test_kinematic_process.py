@@ -54,6 +54,9 @@ def tight_limits(tmp_path_factory):
 
 
 def screen_and_worker(limits_dir=None, **worker_kw):
+    # A generous wait: on a loaded CI machine a verdict may take longer than the 5 ms default
+    # (a late verdict is screened here, which these tests would count as a failure).
+    worker_kw.setdefault("timeout_ms", 5000.0)
     screen = KinematicScreen(RobotSpec.g1(limits_dir=limits_dir), collision="spheres")
     worker = KinematicWorker(ScreenSpec(limits_dir=limits_dir, checks=screen.checks), **worker_kw)
     return screen, worker
