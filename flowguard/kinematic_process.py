@@ -133,11 +133,6 @@ def _segment(tree: dict, fps: float) -> Segment:
     return Segment(tree["q"], tree["root"], tree["quat"], fps)
 
 
-def _result_record(result: StageResult) -> dict:
-    return {"stage": result.stage, "status": result.status, "score": result.score, "threshold": result.threshold,
-            "latency_ms": result.latency_ms, "reason": result.reason}
-
-
 def _worker_main(conn, spec_json: str) -> None:
     """Entry point of the worker process: build the screen, then screen each job until stopped."""
     from .stages import kinematic_result
@@ -167,7 +162,7 @@ def _worker_main(conn, spec_json: str) -> None:
                 # The stop brakes from the segment's end: its two frames before are the segment's last.
                 before = Segment.concat([history.tail(2), segment]).tail(2)
                 results.append(kinematic_result(screen, _segment(tree["stop"], fps), before))
-            reply["results"] = [_result_record(r) for r in results]
+            reply["results"] = [dataclasses.asdict(r) for r in results]  # read back as StageResult(**r)
         except Exception as exc:
             reply["error"] = _describe(exc)
         conn.send_bytes(arraywire.encode(reply))

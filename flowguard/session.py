@@ -20,7 +20,7 @@ import time
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Callable, Optional
+from typing import TYPE_CHECKING, Callable, Optional, Tuple
 
 import numpy as np
 
@@ -510,10 +510,8 @@ class GuardedGenerator:
             warnings.warn(f"flowguard: Stage 3 runs on the caller's thread from now on ({worker.dead})",
                           RuntimeWarning, stacklevel=4)
         if worker is not None and not worker.dead:
-            stop = None
-            if self.gate.fallback.a_max is not None:
-                stop = self._stop(Segment.concat([begun.state.history.tail(2), begun.segment]), 2)
-            begun.screen_job = worker.submit(begun.segment, begun.state.history, stop)
+            stop = self._last_resort(begun.state.history, begun.segment)
+            begun.screen_job = worker.submit(begun.segment, begun.state.history, stop[0] if stop is not None else None)
             if begun.screen_job is not None:
                 begun.after = self._accepted_state(begun)
                 return
@@ -524,14 +522,23 @@ class GuardedGenerator:
         if segment is None:  # cannot happen: only a segment that kept the protocol is screened
             raise FlowguardError("Stage 3 asked to screen no segment")
         result = kinematic_result(self.gate.kinematic, segment, state.history)
+        last_resort = self._last_resort(state.history, segment) if result.passed else None
         stop = None
-        if result.passed and self.gate.fallback.a_max is not None:
-            head = Segment.concat([state.history.tail(2), segment])
-            stop = kinematic_result(self.gate.kinematic, self._stop(head, 2), head.tail(2), "kinematic")
+        if last_resort is not None:
+            braking, before = last_resort
+            stop = kinematic_result(self.gate.kinematic, braking, before, "kinematic")
         begun.kinematic = _with_stop(result, stop)
         # A speculative ``after`` (computed when the segment went to the worker) is kept: a lookahead
         # step begun from it still continues this state.
         begun.after = (begun.after or self._accepted_state(begun)) if begun.kinematic.passed else None
+
+    def _last_resort(self, history: Segment, segment: Segment) -> Optional[Tuple[Segment, Segment]]:
+        """(the braking stop from ``segment``'s end, the two frames before it), or None when the
+        fallback has no acceleration limits to brake with (see :func:`_with_stop`)."""
+        if self.gate.fallback.a_max is None:
+            return None
+        head = Segment.concat([history.tail(2), segment])
+        return self._stop(head, 2), head.tail(2)
 
     def _accepted_state(self, begun: _Begun) -> StreamState:
         segment = begun.segment
