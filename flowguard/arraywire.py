@@ -57,15 +57,58 @@ def _spec(x: Any, arrays: List[np.ndarray]) -> Any:
     raise InputValidationError(f"arraywire cannot send a {type(x).__name__}")
 
 
+def _layout(x: Any, arrays: List[np.ndarray], sig: list) -> None:
+    """Collect the arrays of ``x`` in :func:`_spec`'s order and one hashable token per node: the
+    tree's structure, its arrays' dtypes and shapes and its scalars, all that its spec depends on."""
+    if _is_tensor(x):
+        arr = np.ascontiguousarray(x.detach().cpu().contiguous().numpy())
+        arrays.append(arr)
+        sig.append((1, arr.dtype.str, arr.shape))
+    elif isinstance(x, np.ndarray):
+        if x.dtype.kind not in "biuf":
+            raise InputValidationError(f"arraywire sends numeric and bool arrays only; got dtype {x.dtype}")
+        arr = np.ascontiguousarray(x)
+        arrays.append(arr)
+        sig.append((2, arr.dtype.str, arr.shape))
+    elif isinstance(x, dict):
+        sig.append((3, tuple(x)))
+        for v in x.values():
+            _layout(v, arrays, sig)
+    elif isinstance(x, (list, tuple)):
+        sig.append((4 if isinstance(x, list) else 5, len(x)))
+        for v in x:
+            _layout(v, arrays, sig)
+    elif x is None or isinstance(x, (bool, str, int, float, np.integer, np.floating)):
+        sig.append((0, type(x), repr(x)))  # its value is in the spec
+    else:
+        raise InputValidationError(f"arraywire cannot send a {type(x).__name__}")
+
+
+_TAILS: dict = {}
+"""Layout tokens -> the JSON after the header (tree spec and array table) of a message of that
+layout: a stream of messages of one layout (a Stage 2 job per step) pays for it once."""
+_MAX_TAILS = 64
+
+
 def encode(header: dict, tree: Any = None) -> bytes:
     """One message: ``header`` (JSON-able) and ``tree`` (see the module docstring)."""
     arrays: List[np.ndarray] = []
-    spec = _spec(tree, arrays)
-    table, offset = [], 0
-    for a in arrays:
-        table.append([a.dtype.str, list(a.shape), offset, a.nbytes])
-        offset += a.nbytes
-    meta = json.dumps({"header": header, "tree": spec, "arrays": table}, separators=(",", ":")).encode()
+    sig: list = []
+    _layout(tree, arrays, sig)
+    key = tuple(sig)
+    tail = _TAILS.get(key)
+    if tail is None:
+        spec = _spec(tree, [])  # raises for what cannot be sent: such a layout is never cached
+        table, offset = [], 0
+        for a in arrays:
+            table.append([a.dtype.str, list(a.shape), offset, a.nbytes])
+            offset += a.nbytes
+        tail = (',"tree":' + json.dumps(spec, separators=(",", ":")) + ',"arrays":'
+                + json.dumps(table, separators=(",", ":")) + "}").encode()
+        if len(_TAILS) >= _MAX_TAILS:
+            _TAILS.clear()
+        _TAILS[key] = tail
+    meta = b'{"header":' + json.dumps(header, separators=(",", ":")).encode() + tail
     return b"".join([_LEN.pack(len(meta)), meta] + [a.tobytes() for a in arrays])
 
 

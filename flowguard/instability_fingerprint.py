@@ -127,7 +127,9 @@ class FieldWatch:
             else:
                 marks.append((value, None, None, np.array(value, copy=True)))
         self._marks = marks
-        self._tensors = [m[0] for m in marks if m[3] is None]
+        # Once per tensor object: a sub-module the owner also holds directly (the reference
+        # generator's field inside its model) lists the same tensors twice.
+        self._tensors = list({id(m[0]): m[0] for m in marks if m[3] is None}.values())
         self._tensor_state = _tensor_state(self._tensors)
         self._arrays = [(m[0], m[3]) for m in marks if m[3] is not None]
 

@@ -220,7 +220,10 @@ class _Worker:
         if self.dead is not None:
             return False
         try:
-            ready = multiprocessing.connection.wait([self.conn, self.process.sentinel], timeout)
+            # A reply already there (the usual case with the lookahead) is read without building a
+            # selector over the pipe and the process sentinel (~20 us on the caller's critical path).
+            ready = [self.conn] if self.conn.poll(0) else \
+                multiprocessing.connection.wait([self.conn, self.process.sentinel], timeout)
             if self.conn in ready:
                 header, tree = arraywire.decode(self.conn.recv_bytes())
             elif ready:

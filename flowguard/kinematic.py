@@ -107,6 +107,33 @@ class ScreenReport:
         return pd.DataFrame(rows, columns=cols)
 
 
+def _reason(raw) -> str:
+    """One line from the raw violations ``(kind, frames, names, values, limits)`` of a screen."""
+    return "; ".join(f"{r[0]}: {len(r[1])} violation(s), first at frame {int(r[1].min())} ({r[2][int(r[1].argmin())]})"
+                     for r in raw)
+
+
+def _part(report: ScreenReport, start: int, stop: int) -> ScreenReport:
+    """The report of frames ``start:stop`` of a limits/collision screen, as if screened alone
+    (frames renumbered from 0; a part's velocities and accelerations were read across its start)."""
+    frame_flags = report.frame_flags[start:stop]
+    kind_flags = {kind: f[start:stop] for kind, f in report.kind_flags.items()}
+    raw = []
+    for kind, frames, names, values, limits in report._raw:
+        keep = (frames >= start) & (frames < stop)
+        if keep.any():
+            kept = [lim for lim, k in zip(limits, keep) if k] if isinstance(limits, list) else limits[keep]
+            raw.append((kind, frames[keep] - start, names[keep], values[keep], kept))
+    lim = np.zeros(stop - start, bool)
+    for kind in LIMIT_CHECKS:
+        if kind in kind_flags:
+            lim |= kind_flags[kind]
+    col = kind_flags.get("self_collision")
+    ok = not frame_flags.any()
+    return ScreenReport(ok, "" if ok else _reason(raw), frame_flags, kind_flags, float(lim.mean()),
+                        float(col.mean()) if col is not None else float("nan"), report.latency_ms, tuple(raw))
+
+
 def _failed(reason: str, t0: float, n: int = 0) -> ScreenReport:
     flags = np.ones(n, bool)
     return ScreenReport(False, reason, flags, {}, 1.0 if n else float("nan"), float("nan"),
@@ -196,6 +223,7 @@ class KinematicScreen:
             uniq, self._sj_inv = np.unique(jids, return_inverse=True)
             self._sj_list = [int(j) for j in uniq]  # Pinocchio wants Python ints
             self._s_off = np.asarray(offs)
+            self._sj_refs, self._sj_refs_of = [], None  # see _sphere_distances
             self._pairs = sm.pairs
             m = sm.margin if self.margin is None else self.margin
             self._thr = sm.radii[sm.pairs[:, 0]] + sm.radii[sm.pairs[:, 1]] + m
@@ -233,6 +261,64 @@ class KinematicScreen:
             InputValidationError: ``joint_pos`` or ``prev`` is not 2-D.
         """
         t0 = time.perf_counter()
+        checked = self._validated(joint_pos, dt, prev, root_pos, root_quat_wxyz, t0)
+        if isinstance(checked, ScreenReport):
+            return checked
+        q, q_all, k = checked
+        report = self._screen(q, q_all, k, float(dt), t0)
+        if self._dynamics is not None:
+            report = self._dynamics.extend(report, q, root_pos, root_quat_wxyz, float(dt), t0)
+        return report
+
+    def check_with_stop(self, joint_pos, stop_joint_pos, dt: float, prev=None, root_pos=None, root_quat_wxyz=None,
+                        stop_root_pos=None, stop_root_quat_wxyz=None) -> "tuple[ScreenReport, ScreenReport | None]":
+        """Screen a segment and the braking stop that would follow it, in one pass.
+
+        The reports are those of ``check(joint_pos, dt, prev, root_pos, root_quat_wxyz)`` and,
+        when that one passes, of ``check(stop_joint_pos, dt, prev=<the two frames before the stop>,
+        stop_root_pos, stop_root_quat_wxyz)`` (None when the segment fails: a stop from a rejected
+        segment is never needed). Every test is per frame, and the velocity and acceleration of a
+        stop frame read the same frames either way, so screening the concatenation and splitting
+        its flags gives the same reports with one forward-kinematics loop and one pass of array
+        operations. With dynamic checks (which read the root trajectory across the junction) the
+        two are screened separately.
+
+        Args:
+            joint_pos: ``(T, n)`` segment, rad; ``stop_joint_pos``: ``(S, n)`` frames after it, rad.
+            dt, prev, root_pos, root_quat_wxyz: as in :meth:`check`; ``stop_root_*`` for the stop.
+        """
+        t0 = time.perf_counter()
+        head = np.asarray(joint_pos)
+        if self._dynamics is not None:
+            first = self.check(joint_pos, dt, prev, root_pos, root_quat_wxyz)
+            if not first.ok:
+                return first, None
+            return first, self.check(stop_joint_pos, dt, self._frames_before_stop(prev, head), stop_root_pos,
+                                     stop_root_quat_wxyz)
+        checked = self._validated(joint_pos, dt, prev, root_pos, root_quat_wxyz, t0)
+        if isinstance(checked, ScreenReport):
+            return checked, None
+        q, q_all, k = checked
+        stop_checked = self._validated(stop_joint_pos, dt, q_all[-2:], stop_root_pos, stop_root_quat_wxyz, t0)
+        if isinstance(stop_checked, ScreenReport):  # the stop is the Gate's own: this is a bug, screened apart
+            first = self._screen(q, q_all, k, float(dt), t0)
+            return first, (stop_checked if first.ok else None)
+        s = stop_checked[0]
+        T = q.shape[0]
+        both = self._screen(np.concatenate((q, s)), np.concatenate((q_all, s)), k, float(dt), t0)
+        first = _part(both, 0, T)
+        return first, (_part(both, T, T + s.shape[0]) if first.ok else None)
+
+    @staticmethod
+    def _frames_before_stop(prev, joint_pos: np.ndarray):
+        """The last two frames of ``prev`` followed by ``joint_pos``: what a stop after the segment follows."""
+        if prev is None or not np.asarray(prev).shape[0]:
+            return joint_pos[-2:]
+        return np.concatenate((np.asarray(prev)[-2:], joint_pos))[-2:]
+
+    def _validated(self, joint_pos, dt, prev, root_pos, root_quat_wxyz, t0: float):
+        """``(q, q_all, k)`` float64 frames, prev frames + frames, and how many prev frames; or the
+        failed :class:`ScreenReport` saying why the input cannot be screened."""
         raw_q = np.asarray(joint_pos)
         if raw_q.ndim == 2 and _not_real(raw_q):
             return _failed(f"joint_pos: {_not_real(raw_q)}", t0, raw_q.shape[0])
@@ -251,6 +337,7 @@ class KinematicScreen:
         if bad_dt:
             return _failed(bad_dt, t0, T)
         k = 0
+        q_all = q
         if prev is not None:
             p = np.asarray(prev)
             if p.ndim == 2 and _not_real(p):
@@ -266,15 +353,10 @@ class KinematicScreen:
                     return _failed("prev holds NaN or inf", t0, T)
                 k = p.shape[0]
                 q_all = np.concatenate((p, q))
-        if not k:
-            q_all = q
         bad = self._check_root(root_pos, root_quat_wxyz, T)
         if bad:
             return _failed(bad, t0, T)
-        report = self._screen(q, q_all, k, float(dt), t0)
-        if self._dynamics is not None:
-            report = self._dynamics.extend(report, q, root_pos, root_quat_wxyz, float(dt), t0)
-        return report
+        return q, q_all, k
 
     def check_batch(self, segments, dt: float) -> "BatchReport":
         """Screen many sequences at once (evaluation: JV/SC over long rollouts).
@@ -426,10 +508,7 @@ class KinematicScreen:
                 frame_flags = lim_flags | cf
                 raw.append(craw)
         ok = not frame_flags.any()
-        reason = "" if ok else "; ".join(
-            f"{r[0]}: {len(r[1])} violation(s), first at frame {int(r[1].min())} ({r[2][int(r[1].argmin())]})"
-            for r in raw)
-        return ScreenReport(ok, reason, frame_flags, kind_flags, float(lim_flags.mean()), sc,
+        return ScreenReport(ok, "" if ok else _reason(raw), frame_flags, kind_flags, float(lim_flags.mean()), sc,
                             _ms(t0), tuple(raw))
 
     def _limit_flags(self, Q, dt, starts) -> dict:
@@ -478,15 +557,18 @@ class KinematicScreen:
 
     def _sphere_distances(self, q) -> np.ndarray:
         pin, model, data, qf = self._pin, self._model, self._data, self._q_full
-        oMi = data.oMi
         fk = pin.forwardKinematics
-        ju = self._sj_list
+        if self._sj_refs_of is not data:
+            # References into data.oMi (a vector Pinocchio never resizes): reading one is one
+            # Eigen->numpy call, half the cost of indexing oMi first, and this loop is most of Stage 3.
+            self._sj_refs, self._sj_refs_of = [data.oMi[j] for j in self._sj_list], data
+        refs = self._sj_refs
         H = []
         for t in range(q.shape[0]):
             qf[7:] = q[t]
             fk(model, data, qf)
-            H.extend([oMi[j].homogeneous for j in ju])  # Eigen->numpy per joint dominates; keep it to 1 call
-        H = np.array(H).reshape(q.shape[0], len(ju), 4, 4)[:, self._sj_inv]
+            H.extend([m.homogeneous for m in refs])
+        H = np.array(H).reshape(q.shape[0], len(refs), 4, 4)[:, self._sj_inv]
         c = np.einsum("tsij,sj->tsi", H[..., :3, :3], self._s_off) + H[..., :3, 3]
         diff = c[:, self._pairs[:, 0]] - c[:, self._pairs[:, 1]]
         return np.sqrt((diff * diff).sum(-1))

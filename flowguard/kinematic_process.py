@@ -12,7 +12,7 @@ core is free for the worker.
 **Stage 3 always runs.** The worker only moves where it runs. Whenever its answer is not there in
 time (not started yet, late, dead, busy, or its screen differs from the Gate's), the session
 screens the segment itself, exactly as without a worker, so a worker can cost latency but never
-a wrong verdict: the worker computes with the same function (:func:`~flowguard.stages.kinematic_result`)
+a wrong verdict: the worker computes with the same function (:func:`~flowguard.stages.kinematic_results_with_stop`)
 on the same numbers, and its screen must have the Gate's screen's fingerprint
 (:func:`screen_fingerprint`: the robot's limits, the URDF, the collision model, the checks).
 
@@ -135,7 +135,7 @@ def _segment(tree: dict, fps: float) -> Segment:
 
 def _worker_main(conn, spec_json: str) -> None:
     """Entry point of the worker process: build the screen, then screen each job until stopped."""
-    from .stages import kinematic_result
+    from .stages import kinematic_results_with_stop
 
     try:
         screen = ScreenSpec(**json.loads(spec_json)).build()
@@ -157,11 +157,11 @@ def _worker_main(conn, spec_json: str) -> None:
         try:
             fps = float(header["fps"])
             segment, history = _segment(tree["segment"], fps), _segment(tree["history"], fps)
-            results = [kinematic_result(screen, segment, history)]
-            if results[0].passed and tree.get("stop") is not None:
+            stop, before = None, None
+            if tree.get("stop") is not None:
                 # The stop brakes from the segment's end: its two frames before are the segment's last.
-                before = Segment.concat([history.tail(2), segment]).tail(2)
-                results.append(kinematic_result(screen, _segment(tree["stop"], fps), before))
+                stop, before = _segment(tree["stop"], fps), Segment.concat([history.tail(2), segment]).tail(2)
+            results = [r for r in kinematic_results_with_stop(screen, segment, history, stop, before) if r is not None]
             reply["results"] = [dataclasses.asdict(r) for r in results]  # read back as StageResult(**r)
         except Exception as exc:
             reply["error"] = _describe(exc)

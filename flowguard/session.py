@@ -27,7 +27,7 @@ import numpy as np
 from .decision import Decision
 from .errors import ConfigError, FlowguardError, StageTimeoutError
 from .protocols import Segment, StageResult, as_fps, has_velocity_field, same_fps
-from .stages import _describe, _ms, instability_result, kinematic_result, semantic_result
+from .stages import _describe, _ms, instability_result, kinematic_result, kinematic_results_with_stop, semantic_result
 from .watchdog import GeneratorWatchdog
 
 if TYPE_CHECKING:
@@ -521,13 +521,9 @@ class GuardedGenerator:
         state, segment = begun.state, begun.segment
         if segment is None:  # cannot happen: only a segment that kept the protocol is screened
             raise FlowguardError("Stage 3 asked to screen no segment")
-        result = kinematic_result(self.gate.kinematic, segment, state.history)
-        last_resort = self._last_resort(state.history, segment) if result.passed else None
-        stop = None
-        if last_resort is not None:
-            braking, before = last_resort
-            stop = kinematic_result(self.gate.kinematic, braking, before, "kinematic")
-        begun.kinematic = _with_stop(result, stop)
+        braking, before = self._last_resort(state.history, segment) or (None, None)
+        begun.kinematic = _with_stop(*kinematic_results_with_stop(self.gate.kinematic, segment, state.history,
+                                                                  braking, before))
         # A speculative ``after`` (computed when the segment went to the worker) is kept: a lookahead
         # step begun from it still continues this state.
         begun.after = (begun.after or self._accepted_state(begun)) if begun.kinematic.passed else None

@@ -11,7 +11,7 @@ cannot be read is an "error", never a pass.
 from __future__ import annotations
 
 import time
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -75,6 +75,39 @@ def kinematic_result(screen: KinematicStage, segment: Segment, history: Optional
         prev = history.joint_pos[-2:] if history is not None and history.num_frames else None
         report = screen.check(segment.joint_pos, 1.0 / float(segment.fps), prev=prev,
                               root_pos=segment.root_pos, root_quat_wxyz=segment.root_quat_wxyz)
+    except Exception as exc:
+        return StageResult(stage, "error", latency_ms=_ms(t0), reason=f"Stage 3 failed: {_describe(exc)}")
+    return _from_report(report, stage, t0)
+
+
+def kinematic_results_with_stop(screen: KinematicStage, segment: Segment, history: Optional[Segment],
+                                stop: Optional[Segment], before: Optional[Segment]
+                                ) -> Tuple[StageResult, Optional[StageResult]]:
+    """Stage 3 on ``segment`` and, when it passes, on the braking ``stop`` after it (``before``: the
+    two frames the stop follows); the stop's result is None when it was not screened.
+
+    A screen with ``check_with_stop`` (:class:`~flowguard.KinematicScreen`) screens both in one
+    pass (the same reports); any other :class:`~flowguard.protocols.KinematicStage` gets two calls.
+    """
+    both = getattr(screen, "check_with_stop", None)
+    if stop is None or not callable(both):
+        result = kinematic_result(screen, segment, history)
+        return result, (kinematic_result(screen, stop, before) if stop is not None and result.passed else None)
+    t0 = time.perf_counter()
+    try:
+        prev = history.joint_pos[-2:] if history is not None and history.num_frames else None
+        first, second = both(segment.joint_pos, stop.joint_pos, 1.0 / float(segment.fps), prev=prev,
+                             root_pos=segment.root_pos, root_quat_wxyz=segment.root_quat_wxyz,
+                             stop_root_pos=stop.root_pos, stop_root_quat_wxyz=stop.root_quat_wxyz)
+    except Exception as exc:
+        return StageResult("kinematic", "error", latency_ms=_ms(t0), reason=f"Stage 3 failed: {_describe(exc)}"), None
+    result = _from_report(first, "kinematic", t0)
+    return result, (_from_report(second, "kinematic", t0) if second is not None and result.passed else None)
+
+
+def _from_report(report, stage: str, t0: float) -> StageResult:
+    """A screen's report as Stage 3's result: score = frames with a violation, threshold 0."""
+    try:
         ok = report.ok is True or report.ok is np.True_
         n_bad = float(np.count_nonzero(np.asarray(report.frame_flags)))
         reason = "" if ok else (report.reason or "kinematic screen failed")

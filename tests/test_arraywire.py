@@ -50,3 +50,35 @@ def test_a_truncated_or_forged_message_is_a_typed_error_never_an_object():
     meta = json.dumps({"header": {}, "tree": {"a": 0}, "arrays": [["|O", [1], 0, 8]]}).encode()
     with pytest.raises(InputValidationError, match="array table"):  # an object dtype would need pickle
         arraywire.decode(struct.pack("<I", len(meta)) + meta + b"\0" * 8)
+
+
+def _reference_encode(header, tree):
+    """The message format written out in full, without the layout cache (the oracle)."""
+    arrays = []
+    spec = arraywire._spec(tree, arrays)
+    table, offset = [], 0
+    for a in arrays:
+        table.append([a.dtype.str, list(a.shape), offset, a.nbytes])
+        offset += a.nbytes
+    meta = json.dumps({"header": header, "tree": spec, "arrays": table}, separators=(",", ":")).encode()
+    return b"".join([struct.pack("<I", len(meta)), meta] + [a.tobytes() for a in arrays])
+
+
+def test_cached_layouts_give_the_bytes_of_the_full_encoding():
+    from collections import OrderedDict, namedtuple
+
+    Cond = namedtuple("Cond", "hist text")
+    rng = np.random.default_rng(1)
+    for step in range(8):  # layouts that come back (cache hits) while scalars and values change
+        tree = {"z": torch.randn(1, 64 if step < 6 else 65), "u": [0.0, 0.5, float("nan")][step % 3],
+                "cond": OrderedDict(hist=torch.randn(1, 2, 56), cfg=Cond(np.float32(step % 2), rng.random(3)),
+                                    flags=[True, None, "walk", step % 2]),
+                "probes": [rng.standard_normal((16 - step % 2, 64)).astype(np.float32)]}
+        header = {"kind": "probe", "step": step}
+        assert arraywire.encode(header, tree) == _reference_encode(header, tree)
+        assert arraywire.encode(header, tree) == _reference_encode(header, tree)
+    same_layout_other_scalar = {"a": np.zeros(2), "s": 1}
+    assert arraywire.decode(arraywire.encode({}, {"a": np.zeros(2), "s": True}))[1]["s"] is True
+    assert arraywire.decode(arraywire.encode({}, same_layout_other_scalar))[1]["s"] == 1
+    with pytest.raises(InputValidationError, match="cannot send"):
+        arraywire.encode({}, {"a": np.zeros(2), "s": object()})

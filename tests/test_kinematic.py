@@ -239,3 +239,61 @@ def test_held_frames_get_the_distances_of_their_own_forward_kinematics(g1):
     want = np.stack([col_screen.sphere_distances(row[None])[0] for row in q])
     np.testing.assert_array_equal(got, want)
     assert not np.array_equal(got[0], got[2])  # the frames do differ
+
+
+def _same_report(a, b):
+    assert (a.ok, a.reason) == (b.ok, b.reason)
+    np.testing.assert_array_equal(a.frame_flags, b.frame_flags)
+    assert set(a.kind_flags) == set(b.kind_flags)
+    for kind in a.kind_flags:
+        np.testing.assert_array_equal(a.kind_flags[kind], b.kind_flags[kind], err_msg=kind)
+    np.testing.assert_equal((a.joint_limit_violation_rate, a.self_collision_rate),
+                            (b.joint_limit_violation_rate, b.self_collision_rate))
+    assert a.violations.equals(b.violations)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_segment_and_stop_in_one_pass_give_the_two_separate_reports(g1, seed):
+    # Oracle: check() on the segment, then check() on the stop after the segment's last two frames
+    # (what the Gate did before the one-pass screen). Random segments near the limits, so every kind
+    # of violation lands in either part; with and without prev; one-frame segments too.
+    rng = np.random.default_rng(seed)
+    screen = KinematicScreen(g1, collision="spheres")
+    n = g1.nominal_q.shape[0]
+    T, S = int(rng.choice([1, 2, 8])), int(rng.integers(1, 6))
+    # a quiet segment (mostly passing) then a stop that is quiet, fast or far out (position, collision);
+    # every fourth case a segment that is itself out
+    seg_scale = 0.3 if seed % 4 == 3 else 0.002
+    seg = g1.nominal_q + np.cumsum(rng.normal(0, seg_scale, (T, n)), axis=0)
+    stop = seg[-1] + np.cumsum(rng.normal(0, [0.002, 0.15, 0.5][seed % 3], (S, n)), axis=0)
+    prev = None if seed % 2 == 0 else g1.nominal_q + rng.normal(0, 0.001, (2, n))
+    root, quat = np.tile([0.0, 0.0, 0.79], (T, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
+    first, second = screen.check_with_stop(seg, stop, 0.02, prev=prev, root_pos=root, root_quat_wxyz=quat,
+                                           stop_root_pos=root[-1], stop_root_quat_wxyz=quat[-1])
+    want_first = screen.check(seg, 0.02, prev=prev, root_pos=root, root_quat_wxyz=quat)
+    _same_report(first, want_first)
+    if not want_first.ok:
+        assert second is None  # a rejected segment's stop is never needed
+        return
+    before = (seg if prev is None else np.concatenate([prev, seg]))[-2:]
+    _same_report(second, screen.check(stop, 0.02, prev=before, root_pos=root[-1], root_quat_wxyz=quat[-1]))
+
+
+def test_one_pass_screen_reports_a_violation_in_the_stop_at_the_stops_own_frame(g1):
+    screen = KinematicScreen(g1, checks=("position", "velocity", "acceleration"))
+    seg = np.repeat(g1.nominal_q[None], 4, 0)
+    stop = np.repeat(g1.nominal_q[None], 3, 0)
+    j = 5
+    stop[2, j] = g1.q_max[j] + 0.01  # out of range at stop frame 2 (and too fast getting there)
+    first, second = screen.check_with_stop(seg, stop, 0.02)
+    assert first.ok and not first.frame_flags.any()
+    assert not second.ok and list(np.flatnonzero(second.frame_flags)) == [2]
+    assert "first at frame 2" in second.reason and g1.joint_names[j] in second.reason
+    assert second.violations["frame"].tolist()[0] == 2
+
+
+def test_one_pass_screen_with_a_bad_stop_root_fails_the_stop_not_the_segment(g1):
+    screen = KinematicScreen(g1, checks=("position",))
+    seg = np.repeat(g1.nominal_q[None], 4, 0)
+    first, second = screen.check_with_stop(seg, seg[:2], 0.02, stop_root_quat_wxyz=np.array([2.0, 0, 0, 0]))
+    assert first.ok and second is not None and not second.ok and "not unit" in second.reason
