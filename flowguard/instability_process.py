@@ -135,12 +135,17 @@ def _worker_main(conn, spec_json: str, claim, lock) -> None:
             conn.send_bytes(arraywire.encode({"kind": "failed", "error": _describe(exc)}))
         finally:
             return
+    try:
+        _serve(conn, fn, claim, lock)
+    except (EOFError, OSError):  # the parent is gone (closed its end while a reply was being sent)
+        return
+
+
+def _serve(conn, fn, claim, lock) -> None:
+    """Evaluate claimed chunks of each probe job the parent sends, until it says stop."""
     estimators: Dict[tuple, DirectionalSensitivity] = {}
     while True:
-        try:
-            header, tree = arraywire.decode(conn.recv_bytes())
-        except (EOFError, OSError):  # the parent is gone
-            return
+        header, tree = arraywire.decode(conn.recv_bytes())
         if header.get("kind") != "probe":
             return  # "stop", or anything this worker does not know: stop rather than guess
         step, parts = int(header["step"]), int(header["parts"])
