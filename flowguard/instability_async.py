@@ -267,10 +267,21 @@ def combine_chunks(tau_stab: float, gs: List[np.ndarray], nonfinites: List[np.nd
     nonfinite = np.any(nonfinites, axis=0)
     with np.errstate(invalid="ignore"):
         R = np.sqrt(np.mean((g - g.mean(axis=1, keepdims=True)) ** 2, axis=1))
-    R = np.where(nonfinite | ~np.isfinite(R), np.inf, R)
-    i = int(np.argmax(R))
-    Ri = float(R[i])
-    bad = bool(nonfinite.any())
+    return reading_of_rows(tau_stab, R.tolist(), g.mean(axis=1).tolist(), nonfinite.tolist(), num_evals, method,
+                           uval, latency_ms, token)
+
+
+def reading_of_rows(tau_stab: float, R: List[float], g_mean: List[float], nonfinite: List[bool], num_evals: int,
+                    method: Optional[str], uval: float, latency_ms: float, token: int) -> InstabilityReading:
+    """The reading of one step from its per-row R, mean g and non-finite flags (B rows): the row
+    with the largest R decides; a non-finite row, or an R that is NaN or inf, is R = inf."""
+    if not len(R) == len(g_mean) == len(nonfinite) or not len(R):
+        raise ValueError(f"a reading needs as many R, g_mean and non-finite flags as rows (>= 1); got "
+                         f"{len(R)}, {len(g_mean)}, {len(nonfinite)}")
+    rows = [float("inf") if bad or not r < float("inf") else float(r) for r, bad in zip(R, nonfinite)]
+    i = max(range(len(rows)), key=rows.__getitem__)
+    Ri = rows[i]
+    bad = any(bool(b) for b in nonfinite)
     triggered = bad or not Ri <= tau_stab
     if bad:
         reason = "non-finite latent or velocity: R = inf"
@@ -278,5 +289,5 @@ def combine_chunks(tau_stab: float, gs: List[np.ndarray], nonfinites: List[np.nd
         reason = f"R {Ri:.4g} > tau_stab {tau_stab:.4g}"
     else:
         reason = f"R {Ri:.4g} <= tau_stab {tau_stab:.4g}"
-    return InstabilityReading(Ri, float(np.mean(g[i])), uval, True, bad, triggered, None, reason, latency_ms,
+    return InstabilityReading(Ri, float(g_mean[i]), uval, True, bad, triggered, None, reason, latency_ms,
                               method, num_evals, token)

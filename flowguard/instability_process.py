@@ -52,7 +52,7 @@ from .child_stop import stop_over_pipe
 from .config import call_factory, check_process_factory
 from .errors import ConfigError, Stage2WorkerError
 from .instability import DirectionalSensitivity, InstabilityMonitor, InstabilityReading
-from .instability_async import DeferredProbe, ProbeDraws, _copy, _describe, combine_chunks
+from .instability_async import DeferredProbe, ProbeDraws, _copy, _describe, combine_chunks, reading_of_rows
 from .instability_fingerprint import FieldWatch, field_fingerprint
 
 _LOCK_TIMEOUT_S = 1.0
@@ -163,7 +163,11 @@ def _serve(conn, fn, claim, lock) -> None:
             try:
                 res = est._evaluate(fn, tree["z"], tree["u"], tree["cond"], chunk, None)
                 reply.update(num_evals=int(res.num_evals), method=res.method)
-                payload = {"g": np.asarray(res.g, np.float64), "nonfinite": np.asarray(res.nonfinite, bool)}
+                if parts == 1:  # the whole reading: its rows' R, as the serial monitor computes them
+                    reply.update(_rows(res))
+                    payload = None
+                else:
+                    payload = {"g": np.asarray(res.g, np.float64), "nonfinite": np.asarray(res.nonfinite, bool)}
             except Exception as exc:
                 reply["error"] = _describe(exc)
                 payload = None
@@ -171,6 +175,12 @@ def _serve(conn, fn, claim, lock) -> None:
             i = _claim(claim, lock, step, parts)
             reply["done"] = i is None
             conn.send_bytes(arraywire.encode(reply, payload))
+
+
+def _rows(res) -> dict:
+    """Per batch row R, mean g and the non-finite flag of a result that holds all M probes."""
+    return {"R": [float(x) for x in res.R], "g_mean": [float(x) for x in res.g_mean],
+            "nonfinite": [bool(x) for x in res.nonfinite]}
 
 
 def _stop_worker(process, conn, claim, lock) -> None:
@@ -432,7 +442,8 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
                 return self._failed(uval, why, 1e3 * (time.perf_counter() - t0), token)
             latent = tuple(z.shape[1:])
             eps = self._probe_draws.draw((self.num_probes,) + latent)
-            probes = [np.ascontiguousarray(c) for c in np.array_split(eps, self.parts)]
+            probes = [eps] if self.parts == 1 else \
+                [np.ascontiguousarray(c) for c in np.array_split(eps, self.parts)]
             self._jobs += 1
             job = _Job(fn, _copy(z), _copy(u), uval, _copy(cond), probes, t0, token, remote, self._jobs)
             job.eps = eps
@@ -481,7 +492,9 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
     def _evaluate_here(self, job: _Job, k: int) -> dict:
         res = self._local_estimator(k, job.probes[k].shape[0])._evaluate(job.fn, job.z, job.u, job.cond,
                                                                          job.probes[k], None)
-        return {"g": res.g, "nonfinite": res.nonfinite, "num_evals": res.num_evals, "method": res.method}
+        out = {"num_evals": res.num_evals, "method": res.method}
+        out.update(_rows(res) if self.parts == 1 else {"g": res.g, "nonfinite": res.nonfinite})
+        return out
 
     def _collect(self, job: _Job) -> InstabilityReading:
         started = time.perf_counter()
@@ -524,7 +537,14 @@ class ProcessInstabilityMonitor(InstabilityMonitor):
         for r in ordered:
             if r.get("error"):
                 return self._failed(job.uval, str(r["error"]), latency, job.token)
-        return combine_chunks(self.tau_stab, [np.asarray(r["g"], np.float64) for r in ordered],
-                              [np.asarray(r["nonfinite"], bool) for r in ordered],
-                              int(sum(int(r["num_evals"]) for r in ordered)), ordered[0]["method"], job.uval, latency,
-                              job.token)
+        num_evals = int(sum(int(r["num_evals"]) for r in ordered))
+        try:
+            if self.parts == 1:  # one chunk: the rows' R as computed where it ran (no arrays to combine)
+                r = ordered[0]
+                return reading_of_rows(self.tau_stab, r["R"], r["g_mean"], r["nonfinite"], num_evals, r["method"],
+                                       job.uval, latency, job.token)
+            return combine_chunks(self.tau_stab, [np.asarray(r["g"], np.float64) for r in ordered],
+                                  [np.asarray(r["nonfinite"], bool) for r in ordered], num_evals,
+                                  ordered[0]["method"], job.uval, latency, job.token)
+        except Exception as exc:  # a malformed reply (missing rows, wrong types) is no reading
+            return self._failed(job.uval, f"Stage 2 reading unreadable: {_describe(exc)}", latency, job.token)

@@ -80,6 +80,63 @@ def test_process_R_equals_the_serial_estimator_and_the_worker_takes_part(spec):
         mon.close()
 
 
+@pytest.mark.parametrize("where", ["worker", "here"])
+def test_one_chunk_reading_is_the_serial_estimators_to_the_bit(spec, where):
+    # parts = 1: the reading is built from the rows' R and mean g computed where the chunk ran (the
+    # worker's reply carries them, no arrays); both must be the serial estimator's numbers exactly.
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM, instability=2.0)
+    mon = monitor(toy_spec(instability=2.0), parts=1)
+    try:
+        z, cond = inputs(gen, 1)
+        if where == "here":  # a stalled worker never claims the chunk: closing the probe computes it
+            os.kill(mon.worker_pid, signal.SIGSTOP)
+        mon.begin_step()
+        mon(gen.velocity, z, 0.0, cond)
+        if where == "worker":
+            time.sleep(0.05)  # the worker claims the chunk meanwhile
+        reading = mon.end_step()
+        R, g_mean = serial_R(gen, z, cond, 3)
+        assert reading.error is None and reading.probed, reading.reason
+        assert (reading.R, reading.g_mean) == (R, g_mean)
+        assert mon.chunks == ({"worker": 1, "here": 0} if where == "worker" else {"worker": 0, "here": 1})
+    finally:
+        if where == "here":
+            os.kill(mon.worker_pid, signal.SIGCONT)
+        mon.close()
+
+
+@pytest.mark.parametrize("bad", [{"R": []}, {"nonfinite": [False, False]}, {"R": "inf"}, {"g_mean": None}])
+def test_a_malformed_one_chunk_reply_is_no_reading(spec, bad):
+    gen = ToyFlowGenerator(spec, embedding_dim=DIM)
+    mon = monitor(toy_spec(), parts=1)
+    try:
+        z, cond = inputs(gen, 1)
+
+        def step_by_the_worker():
+            mon.begin_step()
+            mon(gen.velocity, z, 0.0, cond)
+            time.sleep(0.05)  # the worker claims the chunk meanwhile: its reply is the reading
+            return mon.end_step()
+
+        assert step_by_the_worker().error is None
+        worker = mon._worker
+        receive = worker._receive
+
+        def forged(timeout):  # what a broken worker could send for the next job
+            got = receive(timeout)
+            for chunks in worker.results.values():
+                for reply in chunks.values():
+                    reply.update(bad)
+            return got
+
+        worker._receive = forged
+        reading = step_by_the_worker()
+        assert mon.chunks == {"worker": 2, "here": 0}
+        assert reading.triggered and reading.R == np.inf and "unreadable" in (reading.error or ""), reading
+    finally:
+        mon.close()
+
+
 def test_a_stale_model_in_the_worker_gives_no_reading(spec):
     gen = ToyFlowGenerator(spec, embedding_dim=DIM, instability=2.0)
     mon = monitor(toy_spec(instability=0.0))  # the worker built another field
