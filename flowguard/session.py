@@ -606,10 +606,12 @@ class GuardedGenerator:
         v0 = (q0 - history.joint_pos[-2]) * history.fps if history.num_frames >= 2 else np.zeros_like(q0)
         brake = self.gate.fallback.braking(q0, v0, history.fps, fraction=1.0)
         rest = brake[-1] if brake.shape[0] else q0
-        joints = np.concatenate([brake, np.repeat(rest[None], hold_frames, 0)])
+        joints = np.concatenate([brake, np.repeat(rest[None], hold_frames, 0)]).astype(np.float64, copy=False)
         n = joints.shape[0]
-        return Segment(joints, np.repeat(history.root_pos[-1:], n, 0), np.repeat(history.root_quat_wxyz[-1:], n, 0),
-                       history.fps, {"fallback": "stop"})
+        # New float64 arrays computed from a Segment's: no copies and checks again (every step
+        # builds this stop for Stage 3; a non-finite one would fail Stage 3's own checks).
+        return Segment._of_checked(joints, np.repeat(history.root_pos[-1:], n, 0),
+                                   np.repeat(history.root_quat_wxyz[-1:], n, 0), history.fps, {"fallback": "stop"})
 
     def _check_budget(self, result: StageResult, budget: Optional[float]) -> None:
         if budget is not None and not result.latency_ms <= budget:
