@@ -300,7 +300,7 @@ class KinematicScreen:
             return checked, None
         q, q_all, k = checked
         stop_checked = self._validated(stop_joint_pos, dt, q_all[-2:], stop_root_pos, stop_root_quat_wxyz, t0)
-        if isinstance(stop_checked, ScreenReport):  # the stop is the Gate's own: this is a bug, screened apart
+        if isinstance(stop_checked, ScreenReport):  # a stop that cannot be screened (NaN, bad root): it fails alone
             first = self._screen(q, q_all, k, float(dt), t0)
             return first, (stop_checked if first.ok else None)
         s = stop_checked[0]

@@ -87,7 +87,9 @@ def kinematic_results_with_stop(screen: KinematicStage, segment: Segment, histor
     two frames the stop follows); the stop's result is None when it was not screened.
 
     A screen with ``check_with_stop`` (:class:`~flowguard.KinematicScreen`) screens both in one
-    pass (the same reports); any other :class:`~flowguard.protocols.KinematicStage` gets two calls.
+    pass (the same reports; it reads the stop's two frames before from the segment, so ``before``
+    must be the last two frames of ``history`` + ``segment``, as the Gate's always are); any other
+    :class:`~flowguard.protocols.KinematicStage` gets two calls.
     """
     both = getattr(screen, "check_with_stop", None)
     if stop is None or not callable(both):
