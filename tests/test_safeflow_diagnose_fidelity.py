@@ -106,3 +106,51 @@ def test_flow_retraining_options_fail_closed(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_pair_disagreement_is_zero_for_a_perfect_student_and_the_one_step_error_otherwise():
+    """A student whose u = 0 velocity is exactly z1 - z0 copies its teacher (error 0); one that
+    outputs 0 leaves the error |z1 - z0|^2 per latent element, computed here by hand."""
+    from examples.safeflow.reflow import pair_disagreement
+
+    g = torch.Generator().manual_seed(0)
+    z0, z1 = torch.randn(9, 4, generator=g), torch.randn(9, 4, generator=g)
+    pairs = {"z0": z0, "z1": z1, "hist": torch.zeros(9, 2, 3), "text": torch.arange(9.0)[:, None]}
+    delta = (z1 - z0).double()
+
+    def perfect(z, u, hist, text):
+        assert bool((u == 0).all())
+        return (delta[text[:, 0].long()] * 1).float()
+
+    assert torch.allclose(pair_disagreement(perfect, pairs, batch=4), torch.zeros(9), atol=1e-6)
+    lazy = pair_disagreement(lambda z, u, h, t: torch.zeros_like(z), pairs, batch=4)
+    assert torch.allclose(lazy.double(), (delta ** 2).mean(1), atol=1e-6)
+    # relative: a student that does not move misses the whole of the teacher's path (share 1)
+    lazy_rel = pair_disagreement(lambda z, u, h, t: torch.zeros_like(z), pairs, batch=4, relative=True)
+    assert torch.allclose(lazy_rel, torch.ones(9), atol=1e-5)
+    half = pair_disagreement(lambda z, u, h, t: (0.5 * delta[t[:, 0].long()]).float(), pairs, batch=4, relative=True)
+    assert torch.allclose(half, torch.full((9,), 0.25), atol=1e-5)
+
+
+def test_hard_pair_weights_mix_uniform_and_disagreement():
+    from examples.safeflow.reflow import hard_pair_weights
+
+    err = torch.tensor([0.0, 1.0, 3.0, 0.0])
+    assert torch.allclose(hard_pair_weights(err, 0.0), torch.full((4,), 0.25))
+    assert torch.allclose(hard_pair_weights(err, 1.0), torch.tensor([0.0, 0.25, 0.75, 0.0]))
+    w = hard_pair_weights(err, 0.5)
+    assert torch.allclose(w, torch.tensor([0.125, 0.25, 0.5, 0.125])) and abs(float(w.sum()) - 1) < 1e-6
+    assert torch.allclose(hard_pair_weights(torch.zeros(3), 1.0), torch.full((3,), 1 / 3))  # nothing to prioritise
+    for bad_err, share in ((err, 1.5), (err, -0.1), (torch.tensor([1.0, float("nan")]), 0.5),
+                           (torch.tensor([1.0, -1.0]), 0.5), (torch.zeros(0), 0.5)):
+        with pytest.raises(ValueError):
+            hard_pair_weights(bad_err, share)
+
+
+@pytest.mark.parametrize("argv", [["--hard-pairs", "1.5"], ["--hard-pairs", "-0.1"], ["--hard-refresh", "0"]])
+def test_hard_pair_options_fail_closed(argv, capsys):
+    from examples.safeflow.train import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1

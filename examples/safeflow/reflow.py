@@ -52,6 +52,44 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     return loss
 
 
+def pair_disagreement(net, pairs: dict, batch: int = 4096, relative: bool = False) -> torch.Tensor:
+    """Per-pair squared error (N,) of ``net``'s one-step (NFE 1) sample against the teacher's.
+
+    ``pairs`` holds ``z0``, ``z1`` (N, latent) and the conditions ``hist``, ``text``; the error
+    is the mean over latent elements of (z0 + v(z0, 0) - z1)^2, in latent units: the pairs on
+    which the student does *not* yet reproduce its teacher. With ``relative`` it is divided by
+    the teacher's own displacement mean((z1 - z0)^2), so the share of the path the student
+    misses: the absolute error is largest on dance and crawl, whose teacher paths are longest
+    (measured), not on the balance and jumps the student loses.
+    """
+    out = torch.empty(len(pairs["z0"]))
+    with torch.no_grad():
+        for s in range(0, len(out), batch):
+            z0, z1 = pairs["z0"][s:s + batch], pairs["z1"][s:s + batch]
+            v = net(z0, torch.zeros(len(z0)), pairs["hist"][s:s + batch], pairs["text"][s:s + batch])
+            out[s:s + batch] = ((z0 + v - z1) ** 2).mean(1)
+            if relative:
+                out[s:s + batch] /= ((z1 - z0) ** 2).mean(1).clamp_min(1e-8)
+    return out
+
+
+def hard_pair_weights(err: torch.Tensor, share: float) -> torch.Tensor:
+    """Draw probabilities (N,) for the distillation batches: ``(1 - share)`` spread uniformly,
+    ``share`` in proportion to each pair's disagreement ``err`` (N,) >= 0 (prioritised replay).
+
+    ``share = 0`` is the uniform draw of the shipped recipe; a share outside [0, 1], or errors
+    that are negative or not finite, raise ValueError (a NaN would silently skew every draw).
+    """
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"hard-pair share must be in [0, 1], got {share}")
+    if err.ndim != 1 or len(err) == 0 or not bool(torch.isfinite(err).all()) or bool((err < 0).any()):
+        raise ValueError("pair disagreement must be a non-empty 1-D tensor of finite values >= 0")
+    uniform = torch.full_like(err, 1.0 / len(err))
+    total = float(err.sum())
+    hard = err / total if total > 0 else uniform
+    return (1.0 - share) * uniform + share * hard
+
+
 def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, frames: int = 400,
                        seed: int = 0, weights: np.ndarray | None = None, cfg: tuple = (5.0, 3.0)) -> dict:
     """Teacher conditions from closed-loop rollouts of ``model``'s current reflow student.

@@ -24,7 +24,8 @@ from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
 from .guidance import GuidanceConfig, PhysicsCost
-from .reflow import reflow_loss, rollout_conditions, screen_pairs, teacher_pairs
+from .reflow import (hard_pair_weights, pair_disagreement, reflow_loss, rollout_conditions, screen_pairs,
+                     teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
@@ -149,7 +150,18 @@ def main(argv=None) -> int:
                     help="flow: fraction of the flow steps after which rollout rows enter the batches")
     ap.add_argument("--dec-weight", type=float, default=1.0,
                     help="reflow: weight of the loss on the decoded future (features, root deltas weighted up)")
+    ap.add_argument("--hard-pairs", type=float, default=0.0,
+                    help="reflow: share of each batch drawn in proportion to the student's current one-step "
+                         "disagreement with the teacher on that pair (0 = uniform draws, the shipped recipe)")
+    ap.add_argument("--hard-measure", choices=["absolute", "relative"], default="relative",
+                    help="reflow: --hard-pairs by the one-step error in latent units, or divided by the teacher's "
+                         "own displacement |z1 - z0|^2 (the share of its path the student misses)")
+    ap.add_argument("--hard-refresh", type=int, default=250,
+                    help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
+    if not 0.0 <= args.hard_pairs <= 1.0 or args.hard_refresh < 1:
+        print("error: --hard-pairs must be in [0, 1] and --hard-refresh >= 1", file=sys.stderr)
+        raise SystemExit(2)
     if (args.continue_flow or args.fresh_flow) and not args.resume:
         print("error: --continue-flow / --fresh-flow need --resume (a checkpoint whose VAE is kept)", file=sys.stderr)
         raise SystemExit(2)
@@ -399,6 +411,8 @@ def main(argv=None) -> int:
         rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
         cond = {k: torch.cat([cond[k], rc[k]]) for k in cond}
         log(f"{args.rollout_pairs} teacher conditions from reflow-student rollouts")
+    # each data pair's action, to report where the student disagrees with its teacher (--hard-pairs)
+    pair_action = np.r_[window_actions(win, clips)[tr][idx.numpy()], np.full(len(cond["hist"]) - len(idx), "rollout")]
     z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log)
     from flowguard.kinematic import KinematicScreen
 
@@ -407,6 +421,7 @@ def main(argv=None) -> int:
         log(f"screened pairs: kept {int(keep.sum())}/{len(keep)} that pass KinematicScreen")
         z0, z1 = z0[keep], z1[keep]
         cond = {k: v[keep] for k, v in cond.items()}
+        pair_action = pair_action[keep.numpy()]
     for p in model.parameters():
         p.requires_grad_(True)
     model.train()
@@ -417,9 +432,30 @@ def main(argv=None) -> int:
     for p in model.vae.parameters():  # the decoded-future loss reads the VAE, it does not train it
         p.requires_grad_(False)
     pairs = {"z0": z0, "z1": z1, **cond}
+    draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
 
     def reflow_batch():
-        i = torch.randint(len(pairs["z0"]), (args.batch,))
+        if args.hard_pairs > 0:
+            # prioritised distillation: the pairs the student does not yet copy get drawn more,
+            # re-measured as the student learns (measured: mostly dance and crawl, the rollouts
+            # that carry the student's position-limit violations)
+            if draws["w"] is None or len(draws["w"]) != len(pairs["z0"]) or draws["age"] >= args.hard_refresh:
+                was_training = model.reflow.training
+                model.reflow.eval()
+                err = pair_disagreement(model.reflow, pairs, relative=args.hard_measure == "relative")
+                model.reflow.train(was_training)
+                draws["w"], draws["age"] = hard_pair_weights(err, args.hard_pairs), 0
+                log(f"  pair disagreement: mean {float(err.mean()):.4f}, 90th pct {float(err.quantile(0.9)):.4f}")
+                if len(err) == len(pair_action):  # the data (and --rollout-pairs) pairs, per action
+                    both = {m: pair_disagreement(model.reflow, pairs, relative=m == "relative")
+                            for m in ("absolute", "relative")}
+                    for name, e in both.items():
+                        per = {a: float(e[torch.from_numpy(pair_action == a)].mean()) for a in np.unique(pair_action)}
+                        log(f"  {name} per action: " + ", ".join(f"{a} {x:.3f}" for a, x in sorted(per.items(), key=lambda x: -x[1])))
+            draws["age"] += 1
+            i = torch.multinomial(draws["w"], args.batch, replacement=True)
+        else:
+            i = torch.randint(len(pairs["z0"]), (args.batch,))
         return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
                            u0_frac=args.u0_frac, decoder=model if args.dec_weight > 0 else None,
                            dec_weight=args.dec_weight, feat_weight=fw)
@@ -473,7 +509,7 @@ def main(argv=None) -> int:
                                                           "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
-                                                          "distill_boost_scope", "student_init",
+                                                          "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start",
                                                           "rollout_cfg")}},
                args.out / "safeflow.pt")
