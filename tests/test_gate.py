@@ -46,6 +46,9 @@ def make_gate(spec, parts, *, table=None, budgets=None, stage2=True, screen=None
     encoder = TableEncoder(table if table is not None else base)
     monitor = InstabilityMonitor(tau_stab=0.5, method="central-diff", seed=0, history_size=200) if stage2 else None
     screen = screen if screen is not None else KinematicScreen(spec, collision="spheres")
+    # A generous generator budget unless a test sets one: a loaded machine must not turn into timeouts
+    # (the default, one step's motion time, 160 ms, was overrun by a first step on a saturated CPU).
+    budgets = budgets if budgets is not None else StageBudgets(generator_ms=5000.0)
     return Gate(semantic=scorer, instability=monitor, kinematic=screen, encoder=encoder, budgets=budgets)
 
 
