@@ -120,6 +120,10 @@ def main() -> None:
     parser.add_argument("--estimate", action="store_true", help="critical-path model from thread CPU times (see above)")
     parser.add_argument("--pin", action="store_true",
                         help="pin this process to CPU 0 and each Stage 2 worker process to CPU 1 (Linux)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="measure the set-ups this many times in a row (same workers, new steps and seeds) "
+                             "and end with the median of the runs' per-block medians: one run's median moves with "
+                             "the host's load, a claim about the ratio should rest on several")
     parser.add_argument("--block", type=int, default=1,
                         help="consecutive bare steps, then as many gated ones, per set-up (1: alternate step by "
                              "step); at least 10 when a lookahead set-up runs")
@@ -227,17 +231,31 @@ def main() -> None:
     # The lookahead set-ups carry work from one gated step into the next: never measure them
     # alternating with bare steps (the worker would get a bare step's time for free).
     block = max(args.block, 10) if set(runs) & LOOKAHEAD else args.block
-    measure = list(range(args.steps + warm))
-    for start in range(0, len(measure), block):
-        steps = measure[start:start + block]
-        for run in runs.values():  # set-ups interleaved block by block
-            torch.set_num_threads(run["threads"])
-            early = [i for i in steps if i < warm]
-            if early:
-                measure_block(run, early, False)
-                run["waits"].clear()
-            if len(early) < len(steps):
-                measure_block(run, steps[len(early):], True)
+    if args.repeat < 1:
+        parser.error("--repeat must be >= 1")
+    run_medians: dict = {name: [] for name in runs}
+    for rep in range(args.repeat):
+        if rep:  # a new run: the same workers, the next steps (prompts and seeds go on)
+            for run in runs.values():
+                for key in ("bare", "gated", "cpu_bare", "cpu_gated", "block_ratios", "waits"):
+                    run[key].clear()
+                for xs in run["stages"].values():
+                    xs.clear()
+        offset = rep * (args.steps + warm)
+        measure = list(range(offset, offset + args.steps + warm))
+        for start in range(0, len(measure), block):
+            steps = measure[start:start + block]
+            for run in runs.values():  # set-ups interleaved block by block
+                torch.set_num_threads(run["threads"])
+                early = [i for i in steps if i - offset < warm] if rep == 0 else []
+                if early:
+                    measure_block(run, early, False)
+                    run["waits"].clear()
+                if len(early) < len(steps):
+                    measure_block(run, steps[len(early):], True)
+        for name, run in runs.items():
+            if run["block_ratios"]:
+                run_medians[name].append(float(np.median(run["block_ratios"])))
 
     def row(text, xs, base=None):
         xs = np.asarray(xs)
@@ -289,6 +307,17 @@ def main() -> None:
         if chunks:
             print(f"\nprobe chunks evaluated by the worker process: {chunks['worker']}, by the caller "
                   f"(the worker had not claimed them yet, or was busy): {chunks['here']}")
+        print()
+    if args.repeat > 1:
+        print(f"**{args.repeat} runs** (the tables above: the last run). Per run, the median per-block gated / bare "
+              "ratio:\n")
+        print("| set-up | runs | median of the runs | range | runs at or under 1.30x |")
+        print("|---|---|---|---|---|")
+        for name, meds in run_medians.items():
+            if meds:
+                m = np.asarray(meds)
+                print(f"| {name} | {', '.join(f'{x:.2f}' for x in m)} | {np.median(m):.2f}x | "
+                      f"{m.min():.2f}-{m.max():.2f}x | {int((m <= 1.30 + 1e-12).sum())} of {len(m)} |")
         print()
     for run in runs.values():
         for part in (run["guarded"].monitor, run["guarded"].screen_worker):
