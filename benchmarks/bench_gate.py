@@ -32,7 +32,11 @@ Prints per set-up a markdown table of per-stage latency and the total added by t
   segment and its braking stop are screened there while the caller generates the next step.
 
     python benchmarks/bench_gate.py [--generator reference|toy] [--steps 300] [--setups serial1,serial2,concurrent2,process2]
+    python benchmarks/bench_gate.py --setups off1,lookahead2 --steps 300 --block 10 --pin --repeat 8
     python benchmarks/bench_gate.py --estimate [--steps 200]
+
+``--repeat N`` measures the set-ups N times in a row (the same workers, the next steps) and ends with
+the median of the runs' medians and how many runs are at or under 1.30x.
 
 ``--estimate`` measures, on one thread and by thread CPU time (which a busy machine inflates far
 less than wall time), the parts of a step: the generator up to its Stage 2 hook, the generator
