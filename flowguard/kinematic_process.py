@@ -209,6 +209,7 @@ class KinematicWorker:
         self._ready = False
         self._jobs = 0
         self._pending: Dict[int, Optional[dict]] = {}  # job -> reply (None until it arrives)
+        self._stop_sent: Dict[int, bool] = {}  # job -> whether a braking stop went with it
         self._late = 0  # verdicts in a row that did not come in time
         self._finalizer: Optional[weakref.finalize] = None
 
@@ -287,6 +288,7 @@ class KinematicWorker:
             self._fail(f"cannot send to the Stage 3 worker ({_describe(exc)})")
             return None
         self._pending[job] = None
+        self._stop_sent[job] = stop is not None
         return job
 
     def collect(self, job: int) -> Optional[Tuple[StageResult, Optional[StageResult]]]:
@@ -300,6 +302,7 @@ class KinematicWorker:
             if left <= 0 or not self._drain(left):
                 break
         reply = self._pending.pop(job, None)
+        stop_sent = self._stop_sent.pop(job, False)
         if reply is None and not self.dead:
             self._late += 1
             if self._late >= _LATE_IN_A_ROW:
@@ -314,6 +317,8 @@ class KinematicWorker:
             return None
         if not results or any(r.stage != "kinematic" for r in results):
             return None
+        if results[0].passed and stop_sent and len(results) < 2:  # a passing segment's stop left unscreened
+            return None
         self.screened_there += 1
         return results[0], (results[1] if len(results) > 1 else None)
 
@@ -321,12 +326,14 @@ class KinematicWorker:
         """Forget ``job`` (a dropped step's): its verdict is never read."""
         if job is not None:
             self._pending.pop(job, None)
+            self._stop_sent.pop(job, None)
 
     # -- internals --------------------------------------------------------------------------
     def _fail(self, why: str) -> None:
         if not self.dead:
             self.dead = why
         self._pending.clear()
+        self._stop_sent.clear()
 
     def _drain(self, timeout: float) -> bool:
         """Read one message (waiting at most ``timeout`` s), then any already there; False when none came."""

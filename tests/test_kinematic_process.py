@@ -122,6 +122,30 @@ def test_a_worker_holds_two_jobs_and_never_reads_a_discarded_one(spec):
         worker.close()
 
 
+def test_a_reply_without_the_stops_verdict_is_no_verdict(spec):
+    # The session sent a braking stop with a segment that passes: a reply that carries only the
+    # segment's verdict would skip the last-resort check, so it counts as no verdict (screened here).
+    screen, worker = screen_and_worker()
+    worker.start(screen)
+    try:
+        worker.wait_ready()
+        good, hist = next((seg, h) for seg, h in random_segments(spec, 12)
+                          if kinematic_result(screen, seg, h).passed and kinematic_result(screen, seg, seg).passed)
+        handle = worker._handle
+
+        def drop_the_stop(header):
+            if header.get("kind") == "screened" and len(header.get("results", [])) == 2:
+                header = dict(header, results=header["results"][:1])
+            handle(header)
+
+        worker._handle = drop_the_stop
+        assert worker.collect(worker.submit(good, hist, stop=good)) is None
+        got = worker.collect(worker.submit(good, hist))  # no stop sent: the segment's verdict is all there is
+        assert got is not None and got[0].passed and got[1] is None
+    finally:
+        worker.close()
+
+
 def test_a_worker_with_another_screen_gives_no_verdicts(spec, tight_limits):
     screen = KinematicScreen(RobotSpec.g1(), collision="spheres")
     other = KinematicWorker(ScreenSpec(limits_dir=tight_limits, checks=screen.checks))
