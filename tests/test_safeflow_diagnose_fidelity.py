@@ -154,3 +154,80 @@ def test_hard_pair_options_fail_closed(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+class _RootDecoder:
+    """decode_latent puts z[:, :3] into the yaw / pelvis-xy features (4:7) of all 8 frames; the
+    feature scale is 2 mm (2 mrad) per normalised unit, so root_motion is (2 z)^2 averaged by hand."""
+
+    feat_mean = torch.zeros(56)
+    feat_std = torch.full((56,), 0.002)
+
+    def decode_latent(self, hist, z):
+        f = torch.zeros(z.shape[0], 8, 56)
+        f[..., 4:7] = z[:, None, :3]
+        return f
+
+
+def test_root_motion_is_the_decoded_root_motion_in_mm_and_mrad():
+    from examples.safeflow.reflow import root_motion
+
+    z = torch.tensor([[1.0, 0, 0, 5.0], [0.0, 1, 1, -3.0], [0.0, 0, 0, 9.0]])
+    got = root_motion(_RootDecoder(), torch.zeros(3, 2, 56), z)
+    assert torch.allclose(got, torch.tensor([4 / 3, 8 / 3, 0.0]), atol=1e-5)
+
+
+def test_still_loss_adds_the_stand_rows_root_motion_only():
+    """u0_frac = 1: every time is u = 0, so the one-step end point is z0 + v = z0 + a for the
+    constant field v = a; the still term is still_weight * (share of stand rows) * their mean
+    root_motion, by hand, and rows not commanded "stand" pay nothing."""
+    from examples.safeflow.reflow import reflow_loss
+
+    a = torch.tensor([0.5, 0.0, 0.0, 0.0])
+    z0 = torch.zeros(4, 4)
+    z1 = torch.ones(4, 4)
+    net = _ConstantField(a, 0.0)
+    args = (net, z0, z1, torch.zeros(4, 2, 56), torch.zeros(4, 384))
+    base = reflow_loss(*args, u0_frac=1.0)
+    assert torch.allclose(base, ((a - 1.0) ** 2).mean())
+    mask = torch.tensor([True, False, False, False])
+    with_still = reflow_loss(*args, u0_frac=1.0, decoder=_RootDecoder(), still_mask=mask, still_weight=3.0)
+    # the stand row's end point z0 + a = [0.5, 0, 0, 0]: root_motion (2 * 0.5)^2 / 3 = 1 / 3
+    assert torch.allclose(with_still - base, torch.tensor(3.0 * 0.25 * (1 / 3)), atol=1e-6)
+    none = reflow_loss(*args, u0_frac=1.0, decoder=_RootDecoder(), still_mask=torch.zeros(4, dtype=torch.bool),
+                       still_weight=3.0)
+    assert torch.allclose(none, base)
+
+
+@pytest.mark.parametrize("argv", [["--dagger-rounds", "0"], ["--still-weight", "-1"], ["--still-weight", "nan"]])
+def test_dagger_and_still_options_fail_closed(argv, capsys):
+    from examples.safeflow.train import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_teacher_cache_is_read_back_only_for_the_same_settings_and_teacher(tmp_path):
+    from examples.safeflow.generator import SafeFlowModel
+    from examples.safeflow.guidance import GuidanceConfig
+    from examples.safeflow.train import _read_teacher_cache, _write_teacher_cache
+
+    torch.manual_seed(0)
+    model = SafeFlowModel(latent_dim=4, hidden=8, d_model=8, layers=1, heads=1)
+    args = SimpleNamespace(seed=0, reflow_pairs=3, cfg=(3.0, 2.0), screen_pairs=True, distill_boost=(),
+                           distill_boost_scope="both", rollout_pairs=0, teacher_cache=tmp_path / "pairs.npz")
+    z0, z1 = torch.randn(3, 4), torch.randn(3, 4)
+    cond = {"hist": torch.randn(3, 2, 56), "text": torch.randn(3, 384)}
+    assert _read_teacher_cache(args, model, GuidanceConfig(), print) is None  # nothing written yet
+    _write_teacher_cache(args, model, GuidanceConfig(), z0, z1, cond, np.array(["walk", "stand", "dance"]))
+    got = _read_teacher_cache(args, model, GuidanceConfig(), print)
+    assert got is not None
+    assert torch.equal(got[0], z0) and torch.equal(got[1], z1) and torch.equal(got[2]["hist"], cond["hist"])
+    assert list(got[3]) == ["walk", "stand", "dance"]
+    # another seed, another guidance or another teacher: recomputed, not read
+    assert _read_teacher_cache(SimpleNamespace(**{**vars(args), "seed": 1}), model, GuidanceConfig(), print) is None
+    assert _read_teacher_cache(args, model, GuidanceConfig(lam_col=1.0), print) is None
+    with torch.no_grad():
+        next(model.flow.parameters()).add_(1e-3)
+    assert _read_teacher_cache(args, model, GuidanceConfig(), print) is None

@@ -180,3 +180,32 @@ def test_rescore_recomputes_both_rule_sets_from_stored_measurements(tmp_path):
             (got,) = list(csv.DictReader(fh))
         assert int(got["signature"]) == want and int(got["signature_v1"]) == 0 and int(got["signature_v2"]) == 1
         assert "side_jump | " in out.with_suffix(".md").read_text()
+
+
+def test_rescore_summarises_several_csvs_with_the_share_and_its_wilson_interval(tmp_path):
+    """Two CSVs (two seeds) re-scored together: 2 of 3 reflow rollouts show a walk (1.0 m at
+    0.3 m/s forward), so the summary says 2 (67 %) of n = 3 (2 prompts, 2 seeds), and the
+    Wilson 95 % interval of 2/3 is [20.8, 93.9] % (by hand: centre 0.573, half-width 0.365)."""
+    import csv
+
+    from examples.safeflow import fidelity_eval
+
+    base = dict(duration=6.0, fwd_max=1.0, fwd_speed=0.3, lat_max=0.1, drift=1.0, pelvis_start=0.78,
+                pelvis_drop=0.02, pelvis_min=0.76, pelvis_rise=0.01, flight_frames=0, foot_max=0.1,
+                single_support_s=0.3, joint_speed=0.4)
+    still = {**base, "fwd_max": 0.0, "fwd_speed": 0.0, "drift": 0.0}
+    files = []
+    for seed, measures in ((0, [base, still]), (1, [base])):
+        path = tmp_path / f"seed{seed}.csv"
+        rows = [dict(variant="reflow", seed=seed, action="walk", prompt=f"walk {i}", signature=0, clf_rank=3, JV=0.0,
+                     SC=0.0, step_ms=5.0, **m) for i, m in enumerate(measures)]
+        with open(path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        files.append(str(path))
+    out = tmp_path / "both.csv"
+    assert fidelity_eval.main(["--rescore", *files, "--out", str(out)]) == 0
+    table = out.with_suffix(".md").read_text()
+    assert "| reflow | 3 (2, 2) | 2 (67 %) | [21, 94] % |" in table
+    assert fidelity_eval.main(["--rescore", str(tmp_path / "missing.csv"), "--out", str(out)]) == 2

@@ -3,9 +3,15 @@
     python -m examples.safeflow.fidelity_eval --set heldout --out examples/safeflow/results/fidelity_after.csv
     python -m examples.safeflow.fidelity_eval --set dev --variants reflow --checkpoint /tmp/run/safeflow.pt
     python -m examples.safeflow.fidelity_eval --rescore examples/safeflow/results/fidelity_after.csv --out X.csv
+    python -m examples.safeflow.fidelity_eval --set heldout --variants flow reflow --seeds 0 1 2 3 4 --out Y.csv
 
-``--rescore CSV`` generates nothing: it recomputes the signature columns of stored rows (they carry
-every measurement) under the current rules, e.g. earlier v1 results under v2.
+``--rescore CSV [CSV ...]`` generates nothing: it recomputes the signature columns of stored rows (they
+carry every measurement) under the current rules, e.g. earlier v1 results under v2, and summarises the
+CSVs together (e.g. a five-seed flow / reflow run and a one-seed guided run).
+
+``--seeds`` rolls every prompt out once per seed (rows carry ``seed``): one seed moves a prompt's
+verdict as much as its phrasing does, so the summary gives each share with its Wilson 95 % interval
+over the rollouts (n = prompts x seeds).
 
 Every rollout is streamed from the generator's own ``initial_history()`` (as
 ``python -m examples.safeflow.rollout``) for ``--frames`` frames. Columns: the physical
@@ -24,7 +30,7 @@ import csv
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -34,7 +40,7 @@ from .fidelity import (ACCEPTED, DEFAULT_RULES, HERE, RULE_SETS, fit_on_real_cli
 SETS = {"heldout": HERE / "heldout_prompts.tsv", "dev": HERE / "dev_prompts.tsv"}
 
 
-def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=print,
+def evaluate(variants, rows, frames: int, checkpoint=None, seed: int | Sequence[int] = 0, log=print,
              gen_kwargs: Optional[dict] = None, rules: str = DEFAULT_RULES) -> list[dict]:
     """One dict per (variant, prompt) rollout; see the module docstring for the fields.
     ``gen_kwargs`` go to :func:`load_pretrained` (e.g. ``guidance=GuidanceConfig(...)``)."""
@@ -48,7 +54,8 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=pr
     screen = KinematicScreen.for_g1()
     emb = get_encoder("minilm").encode([p for _, p in rows])
     out = []
-    for variant in variants:
+    seeds = [seed] if isinstance(seed, int) else list(seed)
+    for variant, seed in ((v, s) for v in variants for s in seeds):
         gen = load_pretrained(variant, checkpoint=checkpoint, **(gen_kwargs or {}))
         t0 = time.time()
         for (action, prompt), e in zip(rows, emb):
@@ -58,7 +65,7 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=pr
             m = measure(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, seg.fps, soles)
             probs = clf.proba(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, soles)
             rep = screen.check(seg.joint_pos, 1.0 / seg.fps, root_pos=seg.root_pos, root_quat_wxyz=seg.root_quat_wxyz)
-            row = dict(variant=variant, action=action, prompt=prompt, signature=int(shows_action(action, m, rules)),
+            row = dict(variant=variant, seed=seed, action=action, prompt=prompt, signature=int(shows_action(action, m, rules)),
                        **{f"signature_{k}": int(shows_action(action, m, k)) for k in RULE_SETS},
                        clf_rank=clf.rank(action, probs), clf_top=max(probs, key=probs.get),
                        clf_top_action=min(ACCEPTED, key=lambda a: clf.rank(a, probs)),
@@ -70,7 +77,7 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int = 0, log=pr
                 s10 = stream(gen, e, 500, seed=seed)
                 row["stand_drift_10s"] = float(np.linalg.norm(s10.root_pos[:, :2] - s10.root_pos[0, :2], axis=1).max())
             out.append(row)
-        log(f"{variant}: {len(rows)} prompts in {time.time() - t0:.0f} s")
+        log(f"{variant}, seed {seed}: {len(rows)} prompts in {time.time() - t0:.0f} s")
     return out
 
 
@@ -99,7 +106,10 @@ def rescore(rows: list[dict], rules: str = DEFAULT_RULES) -> list[dict]:
 
 
 def summarise(rows: list[dict]) -> str:
-    """Markdown table: per action and variant, signature share, classifier top-1 / top-3, JV, SC."""
+    """Markdown table: per action and variant, signature share, classifier top-1 / top-3, JV, SC;
+    the signature share of all rollouts with its Wilson 95 % interval and n."""
+    from .intervals import wilson
+
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     actions = list(dict.fromkeys(r["action"] for r in rows))
     lines = ["| action | " + " | ".join(f"{v} sig / top1 / top3" for v in variants) + " |",
@@ -113,6 +123,16 @@ def summarise(rows: list[dict]) -> str:
             t3 = np.mean([r["clf_rank"] <= 3 for r in rs])
             cells.append(f"{100 * sig:.0f} % / {100 * t1:.0f} % / {100 * t3:.0f} %")
         lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("| variant | rollouts (prompts, seeds) | signature shown | Wilson 95 % |")
+    lines.append("|---|---|---|---|")
+    for v in variants:
+        rs = [r for r in rows if r["variant"] == v]
+        k = int(sum(int(r["signature"]) for r in rs))
+        lo, hi = wilson(k, len(rs))
+        n_prompts, n_seeds = len({r["prompt"] for r in rs}), len({str(r.get("seed", "")) for r in rs})
+        lines.append(f"| {v} | {len(rs)} ({n_prompts}, {n_seeds}) | {k} ({100 * k / len(rs):.0f} %) "
+                     f"| [{100 * lo:.0f}, {100 * hi:.0f}] % |")
     lines.append("")
     lines.append("| variant | JV % | JV pos / vel / acc % | SC % | stand drift 10 s (m, max over stand prompts) | step ms |")
     lines.append("|---|---|---|---|---|---|")
@@ -133,10 +153,11 @@ def main(argv=None) -> int:
                     choices=["flow", "guided", "reflow"])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, help="several seeds (overrides --seed)")
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--out", type=Path, required=True, help="CSV path (a .md summary is written next to it)")
-    ap.add_argument("--rescore", type=Path, default=None, metavar="CSV",
-                    help="re-score the rows of an earlier CSV under --rules instead of generating")
+    ap.add_argument("--rescore", type=Path, nargs="+", default=None, metavar="CSV",
+                    help="re-score the rows of earlier CSVs under --rules instead of generating (summarised together)")
     ap.add_argument("--guidance", nargs="*", default=(), metavar="FIELD=VALUE",
                     help="override GuidanceConfig fields of the checkpoint's teacher (e.g. lam_stab=0.1)")
     ap.add_argument("--rules", choices=sorted(RULE_SETS), default=DEFAULT_RULES,
@@ -144,8 +165,13 @@ def main(argv=None) -> int:
                          "re-derived on real 6 s windows, rule_calibration.py)")
     args = ap.parse_args(argv)
     if args.rescore is not None:
-        with open(args.rescore, newline="") as fh:
-            rows = rescore(list(csv.DictReader(fh)), args.rules)
+        rows = []
+        for path in args.rescore:
+            if not path.is_file():
+                print(f"error: no CSV {path}", file=sys.stderr)
+                return 2
+            with open(path, newline="") as fh:
+                rows += rescore(list(csv.DictReader(fh)), args.rules)
         table = summarise(rows)
         write_rows(args.out, rows, table)
         print(table)
@@ -155,7 +181,8 @@ def main(argv=None) -> int:
         from . import checkpoint_guidance
 
         gen_kwargs["guidance"] = checkpoint_guidance(args.checkpoint, dict(kv.split("=", 1) for kv in args.guidance))
-    rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, args.seed,
+    seeds = args.seeds if args.seeds else args.seed
+    rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, seeds,
                     log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs, rules=args.rules)
     table = summarise(rows)
     write_rows(args.out, rows, table)

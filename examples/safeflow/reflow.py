@@ -29,13 +29,17 @@ def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance:
 
 
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
-                feat_weight=None) -> torch.Tensor:
+                feat_weight=None, still_mask=None, still_weight: float = 0.0) -> torch.Tensor:
     """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates.
 
     With ``decoder`` (a SafeFlowModel), the one-step sample z0 + v(z0, 0) is also decoded and its
     8 frames are compared to the teacher's decoded frames (normalised features, weighted by
     ``feat_weight`` (56,)): a latent error the decoder amplifies into root motion, which
     integrates into drift, costs what it costs on the robot, not only in latent units.
+
+    With ``still_mask`` (B,) bool (the rows commanded "stand") and ``still_weight`` > 0, those rows'
+    decoded one-step sample also pays :func:`root_motion` (mm and mrad per frame, squared): "stand"
+    means a root at rest, whatever small velocity the teacher's label or the history carries.
     """
     B = z0.shape[0]
     u = torch.rand(B)
@@ -49,7 +53,18 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
             target = decoder.decode_latent(hist, z1)
         err = (decoder.decode_latent(hist, z_hat) - target) ** 2
         loss = loss + dec_weight * (err * (1 if feat_weight is None else feat_weight)).mean()
+    if decoder is not None and still_weight > 0 and still_mask is not None and bool(still_mask.any()):
+        z_hat = zu + (1 - u[:, None]) * v
+        m = still_mask
+        loss = loss + still_weight * root_motion(decoder, hist[m], z_hat[m]).mean() * m.float().mean()
     return loss
+
+
+def root_motion(decoder, hist, z) -> torch.Tensor:
+    """(B,) mean squared root motion per frame of the decoded latents: pelvis xy displacement in mm
+    and yaw change in mrad (features 5:7 and 4, de-normalised with ``decoder.feat_mean/std``)."""
+    f = decoder.decode_latent(hist, z) * decoder.feat_std + decoder.feat_mean
+    return (1e3 * f[..., 4:7]).pow(2).mean(dim=(1, 2))
 
 
 def pair_disagreement(net, pairs: dict, batch: int = 4096, relative: bool = False) -> torch.Tensor:

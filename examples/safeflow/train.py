@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -68,6 +69,42 @@ def history_frames(feat: torch.Tensor) -> tuple:
     return decode(feat, torch.zeros(B), torch.zeros(B, 2))
 
 
+_CACHE_KEYS = ("seed", "reflow_pairs", "cfg", "screen_pairs", "distill_boost", "distill_boost_scope", "rollout_pairs")
+
+
+def _cache_meta(args, model, gcfg) -> str:
+    """What the data teacher pairs depend on besides the data: settings, guidance, the teacher's weights."""
+    digest = hashlib.sha256()
+    for k, v in sorted(model.flow.state_dict().items()):
+        digest.update(k.encode())
+        digest.update(v.detach().contiguous().numpy().tobytes())
+    meta = {k: getattr(args, k) for k in _CACHE_KEYS}
+    meta.update(guidance=dataclasses.asdict(gcfg), flow=digest.hexdigest())
+    return json.dumps(meta, sort_keys=True, default=list)
+
+
+def _read_teacher_cache(args, model, gcfg, log):
+    """(z0, z1, cond, pair_action) from ``--teacher-cache`` when it was written with these settings."""
+    path = args.teacher_cache
+    if path is None or not Path(path).exists():
+        return None
+    with np.load(path, allow_pickle=False) as f:
+        if str(f["meta"]) != _cache_meta(args, model, gcfg):
+            log(f"teacher cache {path}: other settings, recomputing")
+            return None
+        cond = {k[5:]: torch.from_numpy(f[k]) for k in f.files if k.startswith("cond_")}
+        log(f"teacher pairs read from {path}")
+        return torch.from_numpy(f["z0"]), torch.from_numpy(f["z1"]), cond, f["pair_action"].astype(str)
+
+
+def _write_teacher_cache(args, model, gcfg, z0, z1, cond, pair_action) -> None:
+    if args.teacher_cache is None:
+        return
+    Path(args.teacher_cache).parent.mkdir(parents=True, exist_ok=True)
+    np.savez(args.teacher_cache, meta=np.array(_cache_meta(args, model, gcfg)), z0=z0.numpy(), z1=z1.numpy(),
+             pair_action=np.asarray(pair_action, dtype=str), **{f"cond_{k}": v.contiguous().numpy() for k, v in cond.items()})
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--motions", type=Path, default=None)
@@ -108,6 +145,15 @@ def main(argv=None) -> int:
     ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
     ap.add_argument("--student-rollouts", type=int, default=4096,
                     help="teacher conditions from the student's own rollouts, added halfway through reflow")
+    ap.add_argument("--still-weight", type=float, default=0.0,
+                    help="reflow: weight of the decoded root motion (mm, mrad per frame, squared) on rows "
+                         "commanded with a stand prompt (0 = off)")
+    ap.add_argument("--dagger-rounds", type=int, default=1,
+                    help="reflow: rounds of --student-rollouts teacher-labelled student states; the distillation "
+                         "steps are split into rounds + 1 equal phases, a round after each phase but the last")
+    ap.add_argument("--teacher-cache", type=Path, default=None,
+                    help="npz of the data teacher pairs: read when it matches this run's pair settings, else "
+                         "written (saves the guided teacher's ~6 min per run)")
     ap.add_argument("--stand-rollout-share", type=float, default=0.3,
                     help="share of the student rollouts commanded with a stand prompt")
     ap.add_argument("--student-frames", type=int, default=500, help="frames per student rollout")
@@ -159,6 +205,9 @@ def main(argv=None) -> int:
     ap.add_argument("--hard-refresh", type=int, default=250,
                     help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
+    if args.dagger_rounds < 1 or not args.still_weight >= 0:
+        print("error: --dagger-rounds must be >= 1 and --still-weight >= 0", file=sys.stderr)
+        raise SystemExit(2)
     if not 0.0 <= args.hard_pairs <= 1.0 or args.hard_refresh < 1:
         print("error: --hard-pairs must be in [0, 1] and --hard-refresh >= 1", file=sys.stderr)
         raise SystemExit(2)
@@ -413,15 +462,20 @@ def main(argv=None) -> int:
         log(f"{args.rollout_pairs} teacher conditions from reflow-student rollouts")
     # each data pair's action, to report where the student disagrees with its teacher (--hard-pairs)
     pair_action = np.r_[window_actions(win, clips)[tr][idx.numpy()], np.full(len(cond["hist"]) - len(idx), "rollout")]
-    z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log)
     from flowguard.kinematic import KinematicScreen
 
-    if args.screen_pairs:
-        keep = screen_pairs(model, cond, z1, KinematicScreen.for_g1())
-        log(f"screened pairs: kept {int(keep.sum())}/{len(keep)} that pass KinematicScreen")
-        z0, z1 = z0[keep], z1[keep]
-        cond = {k: v[keep] for k, v in cond.items()}
-        pair_action = pair_action[keep.numpy()]
+    cached = _read_teacher_cache(args, model, gcfg, log)
+    if cached is not None:
+        z0, z1, cond, pair_action = cached
+    else:
+        z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log)
+        if args.screen_pairs:
+            keep = screen_pairs(model, cond, z1, KinematicScreen.for_g1())
+            log(f"screened pairs: kept {int(keep.sum())}/{len(keep)} that pass KinematicScreen")
+            z0, z1 = z0[keep], z1[keep]
+            cond = {k: v[keep] for k, v in cond.items()}
+            pair_action = pair_action[keep.numpy()]
+        _write_teacher_cache(args, model, gcfg, z0, z1, cond, pair_action)
     for p in model.parameters():
         p.requires_grad_(True)
     model.train()
@@ -433,6 +487,9 @@ def main(argv=None) -> int:
         p.requires_grad_(False)
     pairs = {"z0": z0, "z1": z1, **cond}
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
+    # --still-weight: the embeddings of the prompts the stand windows carry
+    stand_ids = np.unique(win.prompt_ids[win.stand])
+    stand_emb = emb[torch.from_numpy(stand_ids[stand_ids >= 0])]
 
     def reflow_batch():
         if args.hard_pairs > 0:
@@ -456,18 +513,19 @@ def main(argv=None) -> int:
             i = torch.multinomial(draws["w"], args.batch, replacement=True)
         else:
             i = torch.randint(len(pairs["z0"]), (args.batch,))
+        still = None
+        if args.still_weight > 0:
+            if draws.get("still") is None or len(draws["still"]) != len(pairs["z0"]):
+                draws["still"] = torch.cdist(pairs["text"], stand_emb).min(1).values < 1e-5
+                log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
+            still = draws["still"][i]
         return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
-                           u0_frac=args.u0_frac, decoder=model if args.dec_weight > 0 else None,
-                           dec_weight=args.dec_weight, feat_weight=fw)
+                           u0_frac=args.u0_frac, decoder=model if args.dec_weight > 0 or args.still_weight > 0 else None,
+                           dec_weight=args.dec_weight, feat_weight=fw, still_mask=still, still_weight=args.still_weight)
 
     if args.student_rollouts > 0:
-        # DAgger-style against exposure bias: after half the distillation, the guided teacher
-        # also labels the states the student's own streamed rollouts visit
-        half = args.reflow_steps // 2
-        flow_train(model.reflow, half, 2e-4, reflow_batch, "reflow")
-        for p in model.parameters():
-            p.requires_grad_(False)
-        model.eval()
+        # DAgger-style against exposure bias: after each phase but the last, the guided teacher
+        # also labels the states the current student's own streamed rollouts visit
         ids = np.unique(pid_tr[pid_tr >= 0])
         train_emb = emb[torch.from_numpy(ids)].numpy()
         # the stand prompts get a fixed share: "stand" is the fallback, and the student's small
@@ -478,20 +536,28 @@ def main(argv=None) -> int:
             pa = prompt_actions(win, clips)
             move = move * np.array([max(factors.get(a, 1.0) for a in pa.get(int(i), {"stand"})) for i in ids])
         pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) * move / move.sum())
-        rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames, seed=args.seed,
-                                cfg=tuple(args.cfg),
-                                weights=pw / pw.sum())
-        rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
-        rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1, log=log)
-        if args.screen_pairs:
-            keep = screen_pairs(model, rc, rz1, KinematicScreen.for_g1())
-            rz0, rz1, rc = rz0[keep], rz1[keep], {k: v[keep] for k, v in rc.items()}
-        pairs = {k: torch.cat([pairs[k], v]) for k, v in {"z0": rz0, "z1": rz1, **rc}.items() if k in pairs}
-        log(f"{len(rz0)} teacher pairs from the student's own rollouts")
-        for p in model.reflow.parameters():
-            p.requires_grad_(True)
-        model.train()
-        flow_train(model.reflow, args.reflow_steps - half, 1e-4, reflow_batch, "reflow2")
+        rounds = args.dagger_rounds
+        phase = args.reflow_steps // (rounds + 1)
+        flow_train(model.reflow, phase, 2e-4, reflow_batch, "reflow")
+        for r in range(rounds):
+            for p in model.parameters():
+                p.requires_grad_(False)
+            model.eval()
+            # round 0 keeps the seeds of the single-round recipe, so --dagger-rounds 1 is that recipe
+            rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames,
+                                    seed=args.seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum())
+            rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
+            rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1 + 1000 * r, log=log)
+            if args.screen_pairs:
+                keep = screen_pairs(model, rc, rz1, KinematicScreen.for_g1())
+                rz0, rz1, rc = rz0[keep], rz1[keep], {k: v[keep] for k, v in rc.items()}
+            pairs = {k: torch.cat([pairs[k], v]) for k, v in {"z0": rz0, "z1": rz1, **rc}.items() if k in pairs}
+            log(f"DAgger round {r + 1}/{rounds}: {len(rz0)} teacher pairs from the student's own rollouts")
+            for p in model.reflow.parameters():
+                p.requires_grad_(True)
+            model.train()
+            steps = phase if r < rounds - 1 else args.reflow_steps - phase * rounds
+            flow_train(model.reflow, steps, 1e-4, reflow_batch, "reflow2" if rounds == 1 else f"reflow{r + 2}")
     else:
         flow_train(model.reflow, args.reflow_steps, 2e-4, reflow_batch, "reflow")
 
@@ -506,7 +572,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
