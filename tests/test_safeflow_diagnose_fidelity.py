@@ -199,7 +199,8 @@ def test_still_loss_adds_the_stand_rows_root_motion_only():
     assert torch.allclose(none, base)
 
 
-@pytest.mark.parametrize("argv", [["--dagger-rounds", "0"], ["--still-weight", "-1"], ["--still-weight", "nan"]])
+@pytest.mark.parametrize("argv", [["--dagger-rounds", "0"], ["--still-weight", "-1"], ["--still-weight", "nan"],
+                                  ["--student-cost", "-1"], ["--student-cost", "nan"]])
 def test_dagger_and_still_options_fail_closed(argv, capsys):
     from examples.safeflow.train import main
 
@@ -231,3 +232,42 @@ def test_teacher_cache_is_read_back_only_for_the_same_settings_and_teacher(tmp_p
     with torch.no_grad():
         next(model.flow.parameters()).add_(1e-3)
     assert _read_teacher_cache(args, model, GuidanceConfig(), print) is None
+
+
+class _JointDecoder:
+    """decode_latent sets every modelled joint angle (features 10:33) of all 8 frames to z[:, 0]."""
+
+    feat_mean = torch.zeros(56)
+    feat_std = torch.ones(56)
+
+    def decode_latent(self, hist, z):
+        f = torch.zeros(z.shape[0], 8, 56)
+        f[..., 10:33] = z[:, None, :1]
+        return f
+
+
+class _SquaredJoints(torch.nn.Module):
+    """A stand-in physics cost: the sum of squared joint angles over the future frames."""
+
+    def forward(self, q, root, rpy, n_hist: int = 2):
+        return (q[:, n_hist:] ** 2).sum((1, 2))
+
+
+def test_student_cost_is_the_physics_cost_of_the_students_own_decoded_sample():
+    """u0_frac = 1 and v = a: the student's end point is z0 + a, whose decoded 8 frames hold 23
+    modelled joints at angle (z0 + a)[0]; the added loss is cost_weight * mean(8 * 23 * angle^2)."""
+    from examples.safeflow.reflow import reflow_loss
+
+    a = torch.tensor([0.5, 0.0, 0.0, 0.0])
+    z0 = torch.tensor([[0.0, 0, 0, 0], [1.0, 0, 0, 0]])
+    z1 = torch.zeros(2, 4)
+    cond = {"hist": torch.zeros(2, 2, 56), "hist_q": torch.zeros(2, 2, 29), "hist_root": torch.zeros(2, 2, 3),
+            "hist_rpy": torch.zeros(2, 2, 3)}
+    args = (_ConstantField(a, 0.0), z0, z1, cond["hist"], torch.zeros(2, 384))
+    base = reflow_loss(*args, u0_frac=1.0)
+    got = reflow_loss(*args, u0_frac=1.0, decoder=_JointDecoder(), cost=_SquaredJoints(), cost_cond=cond,
+                      cost_weight=0.5)
+    want = 0.5 * np.mean([8 * 23 * 0.5 ** 2, 8 * 23 * 1.5 ** 2])
+    assert abs(float(got - base) - want) < 1e-3
+    assert torch.allclose(reflow_loss(*args, u0_frac=1.0, decoder=_JointDecoder(), cost=_SquaredJoints(),
+                                      cost_cond=cond, cost_weight=0.0), base)

@@ -29,7 +29,8 @@ def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance:
 
 
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
-                feat_weight=None, still_mask=None, still_weight: float = 0.0) -> torch.Tensor:
+                feat_weight=None, still_mask=None, still_weight: float = 0.0, cost=None, cost_cond=None,
+                cost_weight: float = 0.0) -> torch.Tensor:
     """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates.
 
     With ``decoder`` (a SafeFlowModel), the one-step sample z0 + v(z0, 0) is also decoded and its
@@ -40,6 +41,13 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     With ``still_mask`` (B,) bool (the rows commanded "stand") and ``still_weight`` > 0, those rows'
     decoded one-step sample also pays :func:`root_motion` (mm and mrad per frame, squared): "stand"
     means a root at rest, whatever small velocity the teacher's label or the history carries.
+
+    With ``cost`` (a :class:`PhysicsCost`), ``cost_cond`` (the rows' executed history frames:
+    ``hist``, ``hist_q``, ``hist_root``, ``hist_rpy``) and ``cost_weight`` > 0, the student's own
+    one-step sample pays the teacher's physics cost C(Dec(z_hat)) (its mean over the batch): the
+    guidance the teacher applies along its path becomes a loss on the student's end point, so the
+    student learns the barrier where it does not copy the teacher (a barrier-only cost is zero on a
+    safe segment and adds nothing there).
     """
     B = z0.shape[0]
     u = torch.rand(B)
@@ -53,6 +61,13 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
             target = decoder.decode_latent(hist, z1)
         err = (decoder.decode_latent(hist, z_hat) - target) ** 2
         loss = loss + dec_weight * (err * (1 if feat_weight is None else feat_weight)).mean()
+    if decoder is not None and cost is not None and cost_weight > 0:
+        from .generator import _LatentDecoder
+        from .guidance import segment_cost
+
+        z_hat = zu + (1 - u[:, None]) * v
+        c = segment_cost(cost, _LatentDecoder(decoder), z_hat, cost_cond, decoder.feat_mean, decoder.feat_std)
+        loss = loss + cost_weight * c.mean()
     if decoder is not None and still_weight > 0 and still_mask is not None and bool(still_mask.any()):
         z_hat = zu + (1 - u[:, None]) * v
         m = still_mask
