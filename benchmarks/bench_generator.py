@@ -83,6 +83,8 @@ def main(argv=None) -> int:
     ap.add_argument("--png", type=Path, default=ROOT / "examples/safeflow/figures/physics_graphs.png")
     ap.add_argument("--heldout", action="store_true",
                     help="also run the per-action fidelity table on examples/safeflow/heldout_prompts.tsv")
+    ap.add_argument("--heldout-seeds", type=int, nargs="+", default=[0],
+                    help="seeds of the held-out table (the README's numbers: 0 1 2 3 4; each share with its Wilson interval)")
     args = ap.parse_args(argv)
     pairs = val_prompts(args.prompts)
     prompts = [p for p, _ in pairs]
@@ -136,7 +138,7 @@ def main(argv=None) -> int:
         from examples.safeflow.fidelity_eval import evaluate, summarise
 
         rows_h = evaluate([v for _, v in VARIANTS], fidelity.read_prompt_set(fidelity.HERE / "heldout_prompts.tsv"),
-                          300, log=lambda m: print(m, file=sys.stderr))
+                          300, seed=args.heldout_seeds, log=lambda m: print(m, file=sys.stderr))
         print("\nheld-out phrasings (signature / classifier top-1 / top-3):\n")
         print(summarise(rows_h))
     try:
