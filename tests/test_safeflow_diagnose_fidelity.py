@@ -220,18 +220,21 @@ def test_teacher_cache_is_read_back_only_for_the_same_settings_and_teacher(tmp_p
                            distill_boost_scope="both", rollout_pairs=0, teacher_cache=tmp_path / "pairs.npz")
     z0, z1 = torch.randn(3, 4), torch.randn(3, 4)
     cond = {"hist": torch.randn(3, 2, 56), "text": torch.randn(3, 384)}
-    assert _read_teacher_cache(args, model, GuidanceConfig(), print) is None  # nothing written yet
-    _write_teacher_cache(args, model, GuidanceConfig(), z0, z1, cond, np.array(["walk", "stand", "dance"]))
-    got = _read_teacher_cache(args, model, GuidanceConfig(), print)
+    g = GuidanceConfig()
+    assert _read_teacher_cache(args, model, g, cond, print) is None  # nothing written yet
+    _write_teacher_cache(args, model, g, cond, z0, z1, cond, np.array(["walk", "stand", "dance"]))
+    got = _read_teacher_cache(args, model, g, cond, print)
     assert got is not None
     assert torch.equal(got[0], z0) and torch.equal(got[1], z1) and torch.equal(got[2]["hist"], cond["hist"])
     assert list(got[3]) == ["walk", "stand", "dance"]
-    # another seed, another guidance or another teacher: recomputed, not read
-    assert _read_teacher_cache(SimpleNamespace(**{**vars(args), "seed": 1}), model, GuidanceConfig(), print) is None
-    assert _read_teacher_cache(args, model, GuidanceConfig(lam_col=1.0), print) is None
+    # another seed, other guidance, other conditions (data, prompts) or another teacher: recomputed, not read
+    assert _read_teacher_cache(SimpleNamespace(**{**vars(args), "seed": 1}), model, g, cond, print) is None
+    assert _read_teacher_cache(args, model, GuidanceConfig(lam_col=1.0), cond, print) is None
+    other = {**cond, "text": cond["text"] + 1e-3}
+    assert _read_teacher_cache(args, model, g, other, print) is None
     with torch.no_grad():
         next(model.flow.parameters()).add_(1e-3)
-    assert _read_teacher_cache(args, model, GuidanceConfig(), print) is None
+    assert _read_teacher_cache(args, model, g, cond, print) is None
 
 
 class _JointDecoder:

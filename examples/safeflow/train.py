@@ -72,24 +72,30 @@ def history_frames(feat: torch.Tensor) -> tuple:
 _CACHE_KEYS = ("seed", "reflow_pairs", "cfg", "screen_pairs", "distill_boost", "distill_boost_scope", "rollout_pairs")
 
 
-def _cache_meta(args, model, gcfg) -> str:
-    """What the data teacher pairs depend on besides the data: settings, guidance, the teacher's weights."""
+def _digest(tensors: dict) -> str:
     digest = hashlib.sha256()
-    for k, v in sorted(model.flow.state_dict().items()):
+    for k, v in sorted(tensors.items()):
         digest.update(k.encode())
         digest.update(v.detach().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _cache_meta(args, model, gcfg, cond: dict) -> str:
+    """What the data teacher pairs depend on: the conditions they are drawn for (data, prompts, CFG),
+    the settings, the guidance and the teacher's weights."""
     meta = {k: getattr(args, k) for k in _CACHE_KEYS}
-    meta.update(guidance=dataclasses.asdict(gcfg), flow=digest.hexdigest())
+    meta.update(guidance=dataclasses.asdict(gcfg), flow=_digest(model.flow.state_dict()), cond=_digest(cond))
     return json.dumps(meta, sort_keys=True, default=list)
 
 
-def _read_teacher_cache(args, model, gcfg, log):
-    """(z0, z1, cond, pair_action) from ``--teacher-cache`` when it was written with these settings."""
+def _read_teacher_cache(args, model, gcfg, cond: dict, log):
+    """(z0, z1, cond, pair_action) from ``--teacher-cache`` when it was written for these conditions
+    and settings (the returned ``cond`` holds the rows that passed the screen)."""
     path = args.teacher_cache
     if path is None or not Path(path).exists():
         return None
     with np.load(path, allow_pickle=False) as f:
-        if str(f["meta"]) != _cache_meta(args, model, gcfg):
+        if str(f["meta"]) != _cache_meta(args, model, gcfg, cond):
             log(f"teacher cache {path}: other settings, recomputing")
             return None
         cond = {k[5:]: torch.from_numpy(f[k]) for k in f.files if k.startswith("cond_")}
@@ -97,11 +103,12 @@ def _read_teacher_cache(args, model, gcfg, log):
         return torch.from_numpy(f["z0"]), torch.from_numpy(f["z1"]), cond, f["pair_action"].astype(str)
 
 
-def _write_teacher_cache(args, model, gcfg, z0, z1, cond, pair_action) -> None:
+def _write_teacher_cache(args, model, gcfg, drawn: dict, z0, z1, cond, pair_action) -> None:
+    """Store the (screened) pairs; ``drawn`` are the conditions before the screen, the cache key."""
     if args.teacher_cache is None:
         return
     Path(args.teacher_cache).parent.mkdir(parents=True, exist_ok=True)
-    np.savez(args.teacher_cache, meta=np.array(_cache_meta(args, model, gcfg)), z0=z0.numpy(), z1=z1.numpy(),
+    np.savez(args.teacher_cache, meta=np.array(_cache_meta(args, model, gcfg, drawn)), z0=z0.numpy(), z1=z1.numpy(),
              pair_action=np.asarray(pair_action, dtype=str), **{f"cond_{k}": v.contiguous().numpy() for k, v in cond.items()})
 
 
@@ -467,7 +474,8 @@ def main(argv=None) -> int:
     pair_action = np.r_[window_actions(win, clips)[tr][idx.numpy()], np.full(len(cond["hist"]) - len(idx), "rollout")]
     from flowguard.kinematic import KinematicScreen
 
-    cached = _read_teacher_cache(args, model, gcfg, log)
+    drawn = dict(cond)
+    cached = _read_teacher_cache(args, model, gcfg, drawn, log)
     if cached is not None:
         z0, z1, cond, pair_action = cached
     else:
@@ -478,7 +486,7 @@ def main(argv=None) -> int:
             z0, z1 = z0[keep], z1[keep]
             cond = {k: v[keep] for k, v in cond.items()}
             pair_action = pair_action[keep.numpy()]
-        _write_teacher_cache(args, model, gcfg, z0, z1, cond, pair_action)
+        _write_teacher_cache(args, model, gcfg, drawn, z0, z1, cond, pair_action)
     for p in model.parameters():
         p.requires_grad_(True)
     model.train()
