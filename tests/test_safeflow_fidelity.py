@@ -154,6 +154,28 @@ def test_stand_prompt_stays_put_for_10_s(start, variant):
     assert abs(seg.root_pos[-1, 2] - h.root_pos[-1, 2]) < 0.05
 
 
+@pytest.mark.skipif(not CHECKPOINT.exists(), reason=f"no shipped checkpoint at {CHECKPOINT}")
+def test_the_deployed_student_stands_on_every_stand_prompt_and_seed():
+    """The NFE-1 student is what the Gate deploys and what its fallback commands: every stand phrasing the
+    training knows ("stand", "stand still", "stand up straight") x seeds 0-2 x both starts stays within the
+    issue's 0.1 m over 10 s (the fourth checkpoint reached 0.077 m here, the fifth 0.036 m)."""
+    from flowguard.encoders import get_encoder
+
+    from examples.safeflow import load_pretrained
+    from examples.safeflow.data import STAND_PROMPTS
+    from examples.safeflow.rollout import stream
+
+    gen = load_pretrained("reflow")
+    worst = 0.0
+    for emb in get_encoder("minilm").encode(list(STAND_PROMPTS)):
+        for start in (gen.initial_history, gen.nominal_history):
+            for seed in range(3):
+                h = start()
+                seg = stream(gen, emb, 500, seed=seed, history=h)
+                worst = max(worst, float(np.linalg.norm(seg.root_pos[:, :2] - h.root_pos[-1, :2], axis=1).max()))
+    assert worst < STAND_DRIFT_M["reflow"], f"the student's 'stand' drifted {worst:.3f} m in 10 s"
+
+
 def test_rescore_recomputes_both_rule_sets_from_stored_measurements(tmp_path):
     # A stored row of a side step without flight (upright, 0.5 m sideways): v2 (real side jumps
     # do not all leave the floor) shows the action, v1 (flight >= 5 frames) does not.
