@@ -8,8 +8,8 @@ import time
 import numpy as np
 import torch
 
-from .generator import SafeFlowModel, integrate
-from .guidance import GuidanceConfig, PhysicsCost
+from .generator import SafeFlowModel, _LatentDecoder, integrate
+from .guidance import GuidanceConfig, PhysicsCost, segment_cost
 
 
 def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance: GuidanceConfig,
@@ -55,21 +55,16 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     zu = u[:, None] * z1 + (1 - u[:, None]) * z0
     v = net(zu, u, hist, text)
     loss = ((v - (z1 - z0)) ** 2).mean()
+    z_hat = zu + (1 - u[:, None]) * v  # the straight path's end point from (zu, u): the one-step sample at u = 0
     if decoder is not None and dec_weight > 0:
-        z_hat = zu + (1 - u[:, None]) * v  # the straight path's end point from (zu, u)
         with torch.no_grad():
             target = decoder.decode_latent(hist, z1)
         err = (decoder.decode_latent(hist, z_hat) - target) ** 2
         loss = loss + dec_weight * (err * (1 if feat_weight is None else feat_weight)).mean()
     if decoder is not None and cost is not None and cost_weight > 0:
-        from .generator import _LatentDecoder
-        from .guidance import segment_cost
-
-        z_hat = zu + (1 - u[:, None]) * v
         c = segment_cost(cost, _LatentDecoder(decoder), z_hat, cost_cond, decoder.feat_mean, decoder.feat_std)
         loss = loss + cost_weight * c.mean()
     if decoder is not None and still_weight > 0 and still_mask is not None and bool(still_mask.any()):
-        z_hat = zu + (1 - u[:, None]) * v
         m = still_mask
         loss = loss + still_weight * root_motion(decoder, hist[m], z_hat[m]).mean() * m.float().mean()
     return loss
