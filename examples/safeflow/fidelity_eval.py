@@ -55,8 +55,9 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int | Sequence[
     emb = get_encoder("minilm").encode([p for _, p in rows])
     out = []
     seeds = [seed] if isinstance(seed, int) else list(seed)
+    gens = {v: load_pretrained(v, checkpoint=checkpoint, **(gen_kwargs or {})) for v in variants}
     for variant, seed in ((v, s) for v in variants for s in seeds):
-        gen = load_pretrained(variant, checkpoint=checkpoint, **(gen_kwargs or {}))
+        gen = gens[variant]
         t0 = time.time()
         for (action, prompt), e in zip(rows, emb):
             lat: list = []

@@ -184,7 +184,12 @@ def segment_cost(cost: PhysicsCost, vae, z, cond, feat_mean, feat_std) -> torch.
     ``cond`` carries the normalised history features and the executed history frames
     (``hist_q`` (B, 2, 29), ``hist_root`` (B, 2, 3), ``hist_rpy`` (B, 2, 3)).
     """
-    fut = vae.decode(cond["hist"], z) * feat_std + feat_mean
+    return decoded_cost(cost, vae.decode(cond["hist"], z), cond, feat_mean, feat_std)
+
+
+def decoded_cost(cost: PhysicsCost, fut_n, cond, feat_mean, feat_std) -> torch.Tensor:
+    """C of already decoded normalised future features ``fut_n`` (B, 8, 56) after ``cond``'s history (B,)."""
+    fut = fut_n * feat_std + feat_mean
     q, root, rpy = decode(fut, cond["hist_rpy"][:, -1, 2], cond["hist_root"][:, -1, :2])
     q = torch.cat([cond["hist_q"], q], 1)
     root = torch.cat([cond["hist_root"], root], 1)

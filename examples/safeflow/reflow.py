@@ -8,8 +8,8 @@ import time
 import numpy as np
 import torch
 
-from .generator import SafeFlowModel, _LatentDecoder, integrate
-from .guidance import GuidanceConfig, PhysicsCost, segment_cost
+from .generator import SafeFlowModel, integrate
+from .guidance import GuidanceConfig, PhysicsCost, decoded_cost
 
 
 def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance: GuidanceConfig,
@@ -56,24 +56,34 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     v = net(zu, u, hist, text)
     loss = ((v - (z1 - z0)) ** 2).mean()
     z_hat = zu + (1 - u[:, None]) * v  # the straight path's end point from (zu, u): the one-step sample at u = 0
-    if decoder is not None and dec_weight > 0:
+    use_dec = dec_weight > 0
+    use_cost = cost is not None and cost_weight > 0
+    use_still = still_weight > 0 and still_mask is not None and bool(still_mask.any())
+    if decoder is None or not (use_dec or use_cost or use_still):
+        return loss
+    fut_hat = decoder.decode_latent(hist, z_hat)  # decoded once for the three terms
+    if use_dec:
         with torch.no_grad():
             target = decoder.decode_latent(hist, z1)
-        err = (decoder.decode_latent(hist, z_hat) - target) ** 2
+        err = (fut_hat - target) ** 2
         loss = loss + dec_weight * (err * (1 if feat_weight is None else feat_weight)).mean()
-    if decoder is not None and cost is not None and cost_weight > 0:
-        c = segment_cost(cost, _LatentDecoder(decoder), z_hat, cost_cond, decoder.feat_mean, decoder.feat_std)
+    if use_cost:
+        c = decoded_cost(cost, fut_hat, cost_cond, decoder.feat_mean, decoder.feat_std)
         loss = loss + cost_weight * c.mean()
-    if decoder is not None and still_weight > 0 and still_mask is not None and bool(still_mask.any()):
+    if use_still:
         m = still_mask
-        loss = loss + still_weight * root_motion(decoder, hist[m], z_hat[m]).mean() * m.float().mean()
+        loss = loss + still_weight * _root_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()
     return loss
 
 
 def root_motion(decoder, hist, z) -> torch.Tensor:
     """(B,) mean squared root motion per frame of the decoded latents: pelvis xy displacement in mm
     and yaw change in mrad (features 5:7 and 4, de-normalised with ``decoder.feat_mean/std``)."""
-    f = decoder.decode_latent(hist, z) * decoder.feat_std + decoder.feat_mean
+    return _root_motion_of(decoder, decoder.decode_latent(hist, z))
+
+
+def _root_motion_of(decoder, fut_n) -> torch.Tensor:
+    f = fut_n * decoder.feat_std + decoder.feat_mean
     return (1e3 * f[..., 4:7]).pow(2).mean(dim=(1, 2))
 
 

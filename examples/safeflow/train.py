@@ -498,9 +498,10 @@ def main(argv=None) -> int:
         p.requires_grad_(False)
     pairs = {"z0": z0, "z1": z1, **cond}
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
-    # --still-weight: the embeddings of the prompts the stand windows carry
+    # the prompts the stand windows carry (--still-weight: their embeddings; the student's stand rollouts)
     stand_ids = np.unique(win.prompt_ids[win.stand])
-    stand_emb = emb[torch.from_numpy(stand_ids[stand_ids >= 0])]
+    stand_ids = stand_ids[stand_ids >= 0]
+    stand_emb = emb[torch.from_numpy(stand_ids)]
 
     def reflow_batch():
         if args.hard_pairs > 0:
@@ -535,7 +536,8 @@ def main(argv=None) -> int:
                            u0_frac=args.u0_frac, decoder=model if decoded else None,
                            dec_weight=args.dec_weight, feat_weight=fw, still_mask=still, still_weight=args.still_weight,
                            cost=cost, cost_weight=args.student_cost,
-                           cost_cond={k: pairs[k][i] for k in ("hist", "hist_q", "hist_root", "hist_rpy")})
+                           cost_cond={k: pairs[k][i] for k in ("hist", "hist_q", "hist_root", "hist_rpy")}
+                           if args.student_cost > 0 else None)
 
     if args.student_rollouts > 0:
         # DAgger-style against exposure bias: after each phase but the last, the guided teacher
@@ -544,7 +546,7 @@ def main(argv=None) -> int:
         train_emb = emb[torch.from_numpy(ids)].numpy()
         # the stand prompts get a fixed share: "stand" is the fallback, and the student's small
         # per-step bias integrates into root drift exactly on those long still rollouts
-        stand = np.isin(ids, np.unique(win.prompt_ids[win.stand]))
+        stand = np.isin(ids, stand_ids)
         move = np.where(stand, 0.0, 1.0)
         if factors:
             pa = prompt_actions(win, clips)
