@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import csv
 import os
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -41,6 +42,58 @@ class Clip:
     root_quat: np.ndarray   # (T, 4) wxyz
     prompts: list
     action: str
+    mirrored: bool = False  # a left-right mirror image of the clip ``base_name(name)`` (:func:`mirror_clip`)
+
+
+MIRROR_SUFFIX = "~mirrored"
+# The G1's sagittal mirror (y -> -y) in joint space, in the URDF joint order: joint j of the mirror
+# image takes the angle of joint MIRROR_PERM[j] times MIRROR_SIGN[j] (left and right swapped; the
+# roll and yaw joints, whose axes the reflection reverses, negated). tests/test_safeflow_mirror.py
+# checks it against the URDF with Pinocchio (link poses of the mirrored configuration are the
+# reflected link poses of the original, left and right swapped).
+MIRROR_PERM = np.r_[6:12, 0:6, 12:15, 22:29, 15:22]
+_LEG = [1, -1, -1, 1, 1, -1]           # hip pitch, roll, yaw, knee, ankle pitch, roll
+_ARM = [1, -1, -1, 1, -1, 1, -1]       # shoulder pitch, roll, yaw, elbow, wrist roll, pitch, yaw
+MIRROR_SIGN = np.array(_LEG + _LEG + [-1, -1, 1] + _ARM + _ARM, dtype=float)  # waist yaw, roll, pitch
+_SIDE = re.compile(r"\b(left|right)\b", re.IGNORECASE)
+
+
+def base_name(clip_name: str) -> str:
+    """The recorded clip a (possibly mirrored) clip comes from."""
+    return clip_name[: -len(MIRROR_SUFFIX)] if clip_name.endswith(MIRROR_SUFFIX) else clip_name
+
+
+def swap_sides(prompt: str) -> str:
+    """"leap to the left" -> "leap to the right" (and back): the prompt of the mirror image."""
+    def flip(m):
+        w = {"left": "right", "right": "left"}[m.group(0).lower()]
+        return w.capitalize() if m.group(0)[0].isupper() else w
+    return _SIDE.sub(flip, prompt)
+
+
+def mirror_motion(joint_pos: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray):
+    """The reflection y -> -y of a motion: (T, 29) joints, (T, 3) pelvis position, (T, 4) wxyz
+    orientation. The pelvis orientation R becomes M R M with M = diag(1, -1, 1), i.e. the
+    quaternion (w, x, y, z) -> (w, -x, y, -z)."""
+    jp = joint_pos[:, MIRROR_PERM] * MIRROR_SIGN
+    rp = root_pos * np.array([1.0, -1.0, 1.0])
+    rq = root_quat * np.array([1.0, -1.0, 1.0, -1.0])
+    return jp, rp, rq
+
+
+def mirror_clip(clip: Clip) -> Clip:
+    """The clip's left-right mirror image, its prompts' sides swapped ("kick with the right leg" ->
+    "kick with the left leg"); the action is the same. A standard augmentation for symmetric
+    robots: it doubles the data of every action and balances left and right."""
+    jp, rp, rq = mirror_motion(clip.joint_pos, clip.root_pos, clip.root_quat)
+    return replace(clip, name=clip.name + MIRROR_SUFFIX, joint_pos=jp, root_pos=rp, root_quat=rq,
+                   prompts=[swap_sides(p) for p in clip.prompts], mirrored=True)
+
+
+def with_mirrored(clips: list) -> list:
+    """``clips`` followed by the mirror image of each clip whose image is not in ``clips`` yet."""
+    have = {c.name for c in clips}
+    return list(clips) + [mirror_clip(c) for c in clips if not c.mirrored and c.name + MIRROR_SUFFIX not in have]
 
 
 def _slerp(q0, q1, w):
@@ -300,7 +353,7 @@ def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude
     feats, cids = [], []
     lead = 3
     for ci, c in enumerate(clips):
-        if c.name in exclude or len(c.joint_pos) < 60:
+        if base_name(c.name) in exclude or len(c.joint_pos) < 60:
             continue
         moving = np.flatnonzero(~_edge_runs(quiet_frames(c))[: len(c.joint_pos) - 40])
         if len(moving) == 0:
@@ -375,7 +428,8 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
     history and a moving future. ``synthetic_stand`` static stand windows are appended
     (:func:`_blend_stand_windows`, clip id -1), and ``onset_per_clip`` synthetic onsets per clip
     (:func:`onset_windows`, with the clip's id and prompts, ``onset_share`` of each action's
-    draws). ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action."""
+    draws). ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action
+    (sides swapped on mirrored clips)."""
     from .features import INCREMENTAL, encode, foot_contacts
 
     prompts = list(STAND_PROMPTS) + [p for p in (extra_prompts or {}).get("stand", ()) if p not in STAND_PROMPTS]
@@ -388,7 +442,8 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
         f = encode(c.joint_pos, c.root_pos, c.root_quat, con)
         quiet = _edge_runs(quiet_frames(c))
         ids = []
-        for p in list(c.prompts) + [p for p in (extra_prompts or {}).get(c.action, ()) if p not in c.prompts]:
+        extra = [swap_sides(p) if c.mirrored else p for p in (extra_prompts or {}).get(c.action, ())]
+        for p in list(c.prompts) + [p for p in extra if p not in c.prompts]:
             if p not in index:
                 index[p] = len(prompts)
                 prompts.append(p)

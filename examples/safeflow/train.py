@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data import (STAND_PROMPTS, VAL_CLIPS, boost, default_motions_dir, load_clips, make_windows, prompt_actions,
-                   read_paraphrases, stand_pose, window_actions)
+from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
+                   prompt_actions, read_paraphrases, stand_pose, window_actions, with_mirrored)
 from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
@@ -112,6 +112,11 @@ def _write_teacher_cache(args, model, gcfg, drawn: dict, z0, z1, cond, pair_acti
              pair_action=np.asarray(pair_action, dtype=str), **{f"cond_{k}": v.contiguous().numpy() for k, v in cond.items()})
 
 
+def _resumed_recipe(path: Path) -> dict:
+    """The training settings stored in a checkpoint (empty for one without them)."""
+    return dict(torch.load(path, map_location="cpu", weights_only=True).get("recipe", {}))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--motions", type=Path, default=None)
@@ -200,6 +205,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fresh-flow", action="store_true",
                     help="with --resume: keep the VAE and its statistics, train a new velocity field of --layers / "
                          "--d-model from scratch for --flow-steps (and the student from it)")
+    ap.add_argument("--mirror", action="store_true",
+                    help="add the left-right mirror image of every clip (prompts' sides swapped): twice the data "
+                         "per action, left and right balanced")
     ap.add_argument("--d-model", type=int, default=128, help="velocity field width (new models / --fresh-flow)")
     ap.add_argument("--flow-lr", type=float, default=5e-4, help="flow: peak learning rate (one-cycle)")
     ap.add_argument("--rollout-start", type=float, default=0.5,
@@ -242,13 +250,17 @@ def main(argv=None) -> int:
     t_start = time.time()
     log = lambda m: print(f"[{time.time() - t_start:6.0f} s] {m}", flush=True)
 
+    if args.resume and not args.mirror and _resumed_recipe(args.resume).get("mirror", False):
+        args.mirror = True  # the resumed VAE, flow and prompt bank were trained on the mirrored data
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
+    if args.mirror:
+        clips = with_mirrored(clips)
     factors = _boost_factors(args.distill_boost, {c.action for c in clips})  # before any training
     extra = read_paraphrases(args.paraphrases) if str(args.paraphrases) != "none" else None
     win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed,
                        onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra)
-    val_ids = [i for i, c in enumerate(clips) if c.name in VAL_CLIPS]
+    val_ids = [i for i, c in enumerate(clips) if base_name(c.name) in VAL_CLIPS]  # with their mirror images
     tr = ~np.isin(win.clip_ids, val_ids)
     log(f"{len(clips)} clips, {tr.sum()} train / {(~tr).sum()} val windows, {win.stand.sum()} stand "
         f"({args.synthetic_stand} synthetic), {win.onset.sum()} onset ({win.synthetic_onset.sum()} synthetic), "
@@ -592,7 +604,7 @@ def main(argv=None) -> int:
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
-                                                          "continue_flow", "fresh_flow", "flow_lr", "rollout_start",
+                                                          "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
                                                           "rollout_cfg")}},
                args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
