@@ -178,6 +178,46 @@ class PhysicsCost(nn.Module):
         return total + c.lam_rate * t["rate"] if c.lam_rate else total
 
 
+class FootSkate(nn.Module):
+    """Foot skating of decoded frames (B,): sum over frames and feet of
+    w_contact * relu(v_xy - speed_tol)^2, v_xy the horizontal speed (m/s) of the ankle-roll origin
+    and w_contact = clamp(1 - h / contact_height, 0, 1) from the higher of the two frames' sole
+    heights h (ankle-roll origin minus ``SOLE_BELOW_ANKLE``). A sole on the floor cannot slide on a
+    real robot; the real clips' soles move at a median 0.02-0.08 m/s while low (0.2 m/s in the
+    135 s dance), the generated ones at 0.2-0.6 m/s (eighth round). Zero on a segment whose feet
+    stay put or move only while lifted, so like the barriers it does not push a clean motion.
+    Not in the paper, and not in the teacher's guidance: a loss on the NFE-1 student's sample
+    (``train.py --student-skate``)."""
+
+    def __init__(self, kin: G1Kinematics, speed_tol: float = 0.1, contact_height: float = 0.05, fps: float = 50.0):
+        super().__init__()
+        from .data import SOLE_BELOW_ANKLE
+
+        self.kin, self.speed_tol, self.contact_height, self.fps = kin, speed_tol, contact_height, fps
+        self.sole_below_ankle = SOLE_BELOW_ANKLE
+        self.register_buffer("feet", torch.tensor([kin.link_index["left_ankle_roll_link"],
+                                                   kin.link_index["right_ankle_roll_link"]]))
+
+    def forward(self, q: torch.Tensor, root: torch.Tensor, rpy: torch.Tensor, n_hist: int = 2) -> torch.Tensor:
+        """Frames (B, T, 29), (B, T, 3), (B, T, 3); the motion from the last history frame on counts."""
+        _, p = self.kin(q, root, euler_zyx_to_matrix(rpy))
+        f = p[:, n_hist - 1:, self.feet]                                   # (B, 1 + F, 2, 3)
+        speed = f[..., :2].diff(dim=1).norm(dim=-1) * self.fps             # (B, F, 2) m/s
+        h = f[..., 2] - self.sole_below_ankle
+        h = torch.maximum(h[:, 1:], h[:, :-1])
+        w = (1 - h / self.contact_height).clamp(0.0, 1.0)
+        return (w * torch.relu(speed - self.speed_tol) ** 2).sum((1, 2))
+
+
+def decoded_frames(fut_n, cond, feat_mean, feat_std) -> tuple:
+    """(q, root, rpy) of ``cond``'s executed history frames followed by the decoded normalised future
+    features ``fut_n`` (B, 8, 56): (B, 10, 29), (B, 10, 3), (B, 10, 3)."""
+    fut = fut_n * feat_std + feat_mean
+    q, root, rpy = decode(fut, cond["hist_rpy"][:, -1, 2], cond["hist_root"][:, -1, :2])
+    return (torch.cat([cond["hist_q"], q], 1), torch.cat([cond["hist_root"], root], 1),
+            torch.cat([cond["hist_rpy"], rpy], 1))
+
+
 def segment_cost(cost: PhysicsCost, vae, z, cond, feat_mean, feat_std) -> torch.Tensor:
     """C(Dec(history, z)) per sample (B,), differentiable in z.
 
@@ -189,12 +229,7 @@ def segment_cost(cost: PhysicsCost, vae, z, cond, feat_mean, feat_std) -> torch.
 
 def decoded_cost(cost: PhysicsCost, fut_n, cond, feat_mean, feat_std) -> torch.Tensor:
     """C of already decoded normalised future features ``fut_n`` (B, 8, 56) after ``cond``'s history (B,)."""
-    fut = fut_n * feat_std + feat_mean
-    q, root, rpy = decode(fut, cond["hist_rpy"][:, -1, 2], cond["hist_root"][:, -1, :2])
-    q = torch.cat([cond["hist_q"], q], 1)
-    root = torch.cat([cond["hist_root"], root], 1)
-    rpy = torch.cat([cond["hist_rpy"], rpy], 1)
-    return cost(q, root, rpy)
+    return cost(*decoded_frames(fut_n, cond, feat_mean, feat_std))
 
 
 def guidance_term(cost, vae, z, u, cond, feat_mean, feat_std, config: GuidanceConfig, v=None) -> torch.Tensor:

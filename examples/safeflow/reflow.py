@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from .generator import SafeFlowModel, integrate
-from .guidance import GuidanceConfig, PhysicsCost, decoded_cost
+from .guidance import GuidanceConfig, PhysicsCost, decoded_cost, decoded_frames
 
 
 def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance: GuidanceConfig,
@@ -30,7 +30,7 @@ def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance:
 
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
                 feat_weight=None, still_mask=None, still_weight: float = 0.0, cost=None, cost_cond=None,
-                cost_weight: float = 0.0) -> torch.Tensor:
+                cost_weight: float = 0.0, skate=None, skate_weight: float = 0.0) -> torch.Tensor:
     """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates.
 
     With ``decoder`` (a SafeFlowModel), the one-step sample z0 + v(z0, 0) is also decoded and its
@@ -48,6 +48,9 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     guidance the teacher applies along its path becomes a loss on the student's end point, so the
     student learns the barrier where it does not copy the teacher (a barrier-only cost is zero on a
     safe segment and adds nothing there).
+
+    With ``skate`` (a :class:`guidance.FootSkate`), ``cost_cond`` and ``skate_weight`` > 0, the one-step
+    sample also pays its foot skating (mean over the batch): root motion the legs do not carry.
     """
     B = z0.shape[0]
     u = torch.rand(B)
@@ -59,7 +62,8 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     use_dec = dec_weight > 0
     use_cost = cost is not None and cost_weight > 0
     use_still = still_weight > 0 and still_mask is not None and bool(still_mask.any())
-    if decoder is None or not (use_dec or use_cost or use_still):
+    use_skate = skate is not None and skate_weight > 0
+    if decoder is None or not (use_dec or use_cost or use_still or use_skate):
         return loss
     fut_hat = decoder.decode_latent(hist, z_hat)  # decoded once for the three terms
     if use_dec:
@@ -70,6 +74,8 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     if use_cost:
         c = decoded_cost(cost, fut_hat, cost_cond, decoder.feat_mean, decoder.feat_std)
         loss = loss + cost_weight * c.mean()
+    if use_skate:
+        loss = loss + skate_weight * skate(*decoded_frames(fut_hat, cost_cond, decoder.feat_mean, decoder.feat_std)).mean()
     if use_still:
         m = still_mask
         loss = loss + still_weight * _root_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()

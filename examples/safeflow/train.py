@@ -24,7 +24,7 @@ from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_d
 from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
-from .guidance import GuidanceConfig, PhysicsCost
+from .guidance import FootSkate, GuidanceConfig, PhysicsCost
 from .reflow import (hard_pair_weights, pair_disagreement, reflow_loss, rollout_conditions, screen_pairs,
                      teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts
@@ -163,6 +163,9 @@ def main(argv=None) -> int:
     ap.add_argument("--student-cost", type=float, default=0.0,
                     help="reflow: weight of the teacher's physics cost on the student's own decoded one-step "
                          "sample (0 = off; the barrier-only cost is zero on safe segments)")
+    ap.add_argument("--student-skate", type=float, default=0.0,
+                    help="reflow: weight of the foot skating (guidance.FootSkate: horizontal sole speed above "
+                         "0.1 m/s while on the floor, squared) of the student's own decoded one-step sample (0 = off)")
     ap.add_argument("--dagger-rounds", type=int, default=1,
                     help="reflow: rounds of --student-rollouts teacher-labelled student states; the distillation "
                          "steps are split into rounds + 1 equal phases, a round after each phase but the last")
@@ -223,8 +226,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hard-refresh", type=int, default=250,
                     help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
-    if args.dagger_rounds < 1 or not args.still_weight >= 0 or not args.student_cost >= 0:
-        print("error: --dagger-rounds must be >= 1, --still-weight and --student-cost >= 0", file=sys.stderr)
+    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0):
+        print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost and --student-skate >= 0", file=sys.stderr)
         raise SystemExit(2)
     if not 0.0 <= args.hard_pairs <= 1.0 or args.hard_refresh < 1:
         print("error: --hard-pairs must be in [0, 1] and --hard-refresh >= 1", file=sys.stderr)
@@ -461,6 +464,7 @@ def main(argv=None) -> int:
                           lam_sm=args.lam_sm, lam_stab=args.lam_stab, lam_rate=args.lam_rate,
                           lam_lim=args.lam_lim, lim_margin=args.lim_margin)
     cost = PhysicsCost(kin, gcfg)
+    skate = FootSkate(kin) if args.student_skate > 0 else None
     if factors and args.distill_boost_scope == "both":  # the actions the student loses (diagnose_fidelity.py)
         w_rf = w_tr * torch.from_numpy(boost(window_actions(win, clips)[tr], factors))
         idx = torch.multinomial(w_rf, args.reflow_pairs, replacement=True)
@@ -543,13 +547,14 @@ def main(argv=None) -> int:
                 draws["still"] = torch.cdist(pairs["text"], stand_emb).min(1).values < 1e-5
                 log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
             still = draws["still"][i]
-        decoded = args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0
+        decoded = args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0 or args.student_skate > 0
         return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
                            u0_frac=args.u0_frac, decoder=model if decoded else None,
                            dec_weight=args.dec_weight, feat_weight=fw, still_mask=still, still_weight=args.still_weight,
                            cost=cost, cost_weight=args.student_cost,
+                           skate=skate, skate_weight=args.student_skate,
                            cost_cond={k: pairs[k][i] for k in ("hist", "hist_q", "hist_root", "hist_rpy")}
-                           if args.student_cost > 0 else None)
+                           if args.student_cost > 0 or args.student_skate > 0 else None)
 
     if args.student_rollouts > 0:
         # DAgger-style against exposure bias: after each phase but the last, the guided teacher
@@ -600,7 +605,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "student_cost", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "student_cost", "student_skate", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
