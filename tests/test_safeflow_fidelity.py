@@ -231,3 +231,31 @@ def test_rescore_summarises_several_csvs_with_the_share_and_its_wilson_interval(
     table = out.with_suffix(".md").read_text()
     assert "| reflow | 3 (2, 2) | 2 (67 %) | [21, 94] % |" in table
     assert fidelity_eval.main(["--rescore", str(tmp_path / "missing.csv"), "--out", str(out)]) == 2
+
+
+def test_skate_speed_is_zero_for_planted_soles_and_the_slide_speed_otherwise():
+    from examples.safeflow.fidelity import skate_speed
+
+    T = 50
+    planted = np.zeros((T, 2, 3))
+    assert skate_speed(planted) == 0.0
+    slide = planted.copy()
+    slide[:, 0, 0] = 0.3 * np.arange(T) / 50.0         # the left sole slides at 0.3 m/s on the floor
+    slide[:, 1, 1] = 0.5 * np.arange(T) / 50.0         # the right one at 0.5 m/s ...
+    slide[:, 1, 2] = 0.1                               # ... but lifted: not skating
+    assert skate_speed(slide) == pytest.approx(0.3)
+    assert np.isnan(skate_speed(slide[:, 1:]))         # never on the floor
+
+
+@needs_motions
+def test_real_clips_barely_skate(clips):
+    """The oracle for the measure: Pinocchio on the URDF over the real clips (retargeted mocap skates a
+    little: walks ~0.09 m/s, the long dance ~0.2 m/s); generated motion before the eighth round 0.2-2.7 m/s."""
+    from examples.safeflow.fidelity import skate_speed, sole_positions
+
+    by_action = {}
+    for c in clips:
+        by_action.setdefault(c.action, []).append(skate_speed(sole_positions(c.joint_pos, c.root_pos, c.root_quat)))
+    medians = {a: float(np.nanmedian(v)) for a, v in by_action.items()}
+    assert max(medians.values()) < 0.25, medians
+    assert medians["squat"] < 0.05 and medians["single_foot_balance"] < 0.05, medians

@@ -91,18 +91,23 @@ class FootKinematics:
         self.q_index = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in names])
         self.feet = [self.model.getFrameId(f) for f in ("left_ankle_roll_link", "right_ankle_roll_link")]
 
-    def sole_heights(self, joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
-        """(T, 2) left/right sole height above the floor, m (ankle-roll origin minus the sole offset)."""
+    def sole_positions(self, joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
+        """(T, 2, 3) left/right sole point, m: the ankle-roll origin, ``SOLE_BELOW_ANKLE`` lower."""
         pin = self.pin
-        out = np.empty((len(joint_pos), 2))
+        out = np.empty((len(joint_pos), 2, 3))
         q = np.zeros(self.model.nq)
         for t in range(len(joint_pos)):
             w, x, y, z = root_quat_wxyz[t]
             q[:3], q[3:7] = root_pos[t], (x, y, z, w)
             q[self.q_index] = joint_pos[t]
             pin.framesForwardKinematics(self.model, self.data, q)
-            out[t] = [self.data.oMf[f].translation[2] for f in self.feet]
-        return out - SOLE_BELOW_ANKLE
+            out[t] = [self.data.oMf[f].translation for f in self.feet]
+        out[..., 2] -= SOLE_BELOW_ANKLE
+        return out
+
+    def sole_heights(self, joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
+        """(T, 2) left/right sole height above the floor, m (ankle-roll origin minus the sole offset)."""
+        return self.sole_positions(joint_pos, root_pos, root_quat_wxyz)[..., 2]
 
 
 _FEET: Optional[FootKinematics] = None
@@ -115,6 +120,29 @@ def sole_heights(joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
         _FEET = FootKinematics()
     return _FEET.sole_heights(np.asarray(joint_pos, float), np.asarray(root_pos, float),
                               np.asarray(root_quat_wxyz, float))
+
+
+def sole_positions(joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
+    """(T, 2, 3) sole points with a shared :class:`FootKinematics`."""
+    global _FEET
+    if _FEET is None:
+        _FEET = FootKinematics()
+    return _FEET.sole_positions(np.asarray(joint_pos, float), np.asarray(root_pos, float),
+                                np.asarray(root_quat_wxyz, float))
+
+
+SKATE_HEIGHT = 0.02  # m: a sole this low is on the floor for the skate measure
+
+
+def skate_speed(soles: np.ndarray, fps: float = FPS, height: float = SKATE_HEIGHT) -> float:
+    """Foot skating of a motion: the median horizontal speed (m/s) of the soles over the frame
+    steps where a sole stays below ``height`` (both frames), NaN when no sole touches the floor.
+    ``soles`` (T, 2, 3) from :func:`sole_positions`. A planted foot does not slide; the real (retargeted)
+    clips' medians are 0.02-0.21 m/s per action (squat 0.03, walk 0.09, dance 0.21; the test bounds them)."""
+    soles = np.asarray(soles, float)
+    v = np.linalg.norm(np.diff(soles[..., :2], axis=0), axis=-1) * fps
+    low = (soles[1:, :, 2] < height) & (soles[:-1, :, 2] < height)
+    return float(np.median(v[low])) if low.any() else float("nan")
 
 
 def _longest_run(mask: np.ndarray) -> int:

@@ -17,7 +17,8 @@ Every rollout is streamed from the generator's own ``initial_history()`` (as
 ``python -m examples.safeflow.rollout``) for ``--frames`` frames. Columns: the physical
 measurements and signature verdict (:mod:`examples.safeflow.fidelity`), the action classifier's
 rank of the prompt's action (1 = top-1), and JV (position, velocity, acceleration) and SC share
-of frames from ``flowguard.KinematicScreen.for_g1()``. Stand prompts also get a 10 s (500-frame)
+of frames from ``flowguard.KinematicScreen.for_g1()``, and ``skate_speed`` (``fidelity.skate_speed``: the
+median horizontal speed of a sole on the floor, m/s). Stand prompts also get a 10 s (500-frame)
 rollout whose largest horizontal root distance from the start is ``stand_drift_10s``.
 ``signature`` is the verdict of the ``--rules`` set (default v2, re-derived on real 6 s windows);
 ``signature_v1`` / ``signature_v2`` are both rule sets' verdicts, for comparison with earlier CSVs (v1).
@@ -35,7 +36,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .fidelity import (ACCEPTED, DEFAULT_RULES, HERE, RULE_SETS, fit_on_real_clips, measure, read_prompt_set,
-                       shows_action, sole_heights)
+                       shows_action, skate_speed, sole_positions)
 
 SETS = {"heldout": HERE / "heldout_prompts.tsv", "dev": HERE / "dev_prompts.tsv"}
 
@@ -62,7 +63,8 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int | Sequence[
         for (action, prompt), e in zip(rows, emb):
             lat: list = []
             seg = stream(gen, e, frames, seed=seed, latencies=lat)
-            soles = sole_heights(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz)
+            sole_xyz = sole_positions(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz)
+            soles = sole_xyz[..., 2]
             m = measure(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, seg.fps, soles)
             probs = clf.proba(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, soles)
             rep = screen.check(seg.joint_pos, 1.0 / seg.fps, root_pos=seg.root_pos, root_quat_wxyz=seg.root_quat_wxyz)
@@ -72,7 +74,7 @@ def evaluate(variants, rows, frames: int, checkpoint=None, seed: int | Sequence[
                        clf_top_action=min(ACCEPTED, key=lambda a: clf.rank(a, probs)),
                        JV=rep.joint_limit_violation_rate, SC=rep.self_collision_rate,
                        **{f"JV_{k}": float(np.mean(v)) for k, v in rep.kind_flags.items() if k != "self_collision"},
-                       step_ms=1e3 * float(np.median(lat)), **m.as_dict(),
+                       step_ms=1e3 * float(np.median(lat)), skate_speed=skate_speed(sole_xyz, seg.fps), **m.as_dict(),
                        **{f"p_{k}": float(v) for k, v in probs.items()})
             if action == "stand":
                 s10 = stream(gen, e, 500, seed=seed)
@@ -97,13 +99,20 @@ def rescore(rows: list[dict], rules: str = DEFAULT_RULES) -> list[dict]:
         probs = {k[2:]: float(v) for k, v in r.items() if k.startswith("p_") and v not in ("", None)}
         if probs:
             r["clf_rank"] = ActionClassifier.rank(r["action"], probs)
-        for k in ("clf_rank", "JV", "SC", "step_ms", "stand_drift_10s", "JV_position", "JV_velocity", "JV_acceleration"):
+        for k in ("clf_rank", "JV", "SC", "step_ms", "stand_drift_10s", "JV_position", "JV_velocity", "JV_acceleration",
+                  "skate_speed"):
             if k in r and r[k] not in ("", None):
                 r[k] = float(r[k])
         if r.get("stand_drift_10s") in ("", None):
             r.pop("stand_drift_10s", None)
         out.append(r)
     return out
+
+
+def _median_or_nan(values: list) -> float:
+    """Median of the finite values (NaN when none: rows of CSVs written before a column existed)."""
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.median(finite)) if finite else float("nan")
 
 
 def summarise(rows: list[dict]) -> str:
@@ -135,15 +144,17 @@ def summarise(rows: list[dict]) -> str:
         lines.append(f"| {v} | {len(rs)} ({n_prompts}, {n_seeds}) | {k} ({100 * k / len(rs):.0f} %) "
                      f"| [{100 * lo:.0f}, {100 * hi:.0f}] % |")
     lines.append("")
-    lines.append("| variant | JV % | JV pos / vel / acc % | SC % | stand drift 10 s (m, max over stand prompts) | step ms |")
-    lines.append("|---|---|---|---|---|---|")
+    lines.append("| variant | JV % | JV pos / vel / acc % | SC % | stand drift 10 s (m, max over stand prompts) | step ms "
+                 "| foot skate m/s (median of rollouts) |")
+    lines.append("|---|---|---|---|---|---|---|")
     for v in variants:
         rs = [r for r in rows if r["variant"] == v]
         jk = " / ".join(f"{100 * np.mean([r.get(f'JV_{k}', np.nan) for r in rs]):.2f}"
                         for k in ("position", "velocity", "acceleration"))
         drift = [r["stand_drift_10s"] for r in rs if "stand_drift_10s" in r]
         lines.append(f"| {v} | {100 * np.mean([r['JV'] for r in rs]):.2f} | {jk} | {100 * np.mean([r['SC'] for r in rs]):.2f} "
-                     f"| {max(drift) if drift else float('nan'):.3f} | {np.median([r['step_ms'] for r in rs]):.1f} |")
+                     f"| {max(drift) if drift else float('nan'):.3f} | {np.median([r['step_ms'] for r in rs]):.1f} "
+                     f"| {_median_or_nan([float(r.get('skate_speed', np.nan)) for r in rs]):.3f} |")
     return "\n".join(lines)
 
 
