@@ -94,3 +94,37 @@ def test_reflow_loss_adds_the_skate_of_the_students_decoded_sample(kin):
     assert float(got - base) == pytest.approx(0.5 * 2 * F * 0.4 ** 2, rel=5e-3)
     off = reflow_loss(*args, u0_frac=1.0, decoder=Decoder(), skate=FootSkate(kin), skate_weight=0.0, cost_cond=cond)
     assert torch.allclose(off, base)
+
+
+def test_least_skating_keeps_each_actions_cleanest_share():
+    from examples.safeflow.reflow import least_skating
+
+    skate = torch.tensor([5.0, 1.0, 3.0, 2.0, 0.1, 0.4, 9.0, 0.2])
+    action = np.array(["walk", "walk", "walk", "walk", "squat", "squat", "squat", "squat"])
+    keep = least_skating(skate, action, 0.5)
+    # per action, not over the pool: the whole pool's cleanest half would be squats only
+    assert keep.tolist() == [False, True, False, True, True, False, False, True]
+    assert least_skating(skate, action, 1.0).all()
+
+
+def test_pair_skate_decodes_each_teacher_sample_after_its_history(kin):
+    from examples.safeflow.reflow import pair_skate
+
+    class Model:
+        feat_mean = torch.zeros(56)
+        feat_std = torch.ones(56)
+
+        def decode_latent(self, hist, z):
+            f = hist[:, -1:].repeat(1, F, 1).clone()
+            f[..., 5] = z[:, None, 0]
+            return f
+
+    q, root, rpy = _frames(kin)
+    hist = torch.zeros(3, 2, 56)
+    hist[..., 7] = root[0, 0, 2]
+    cond = {"hist": hist, "hist_q": q[:, :2].repeat(3, 1, 1), "hist_root": root[:, :2].repeat(3, 1, 1),
+            "hist_rpy": rpy[:, :2].repeat(3, 1, 1)}
+    z1 = torch.tensor([[0.0], [0.01], [0.004]])  # 0, 0.5 and 0.2 m/s forward
+    got = pair_skate(Model(), FootSkate(kin), cond, z1, batch=2)
+    want = torch.tensor([0.0, 2 * F * 0.4 ** 2, 2 * F * 0.1 ** 2])
+    assert torch.allclose(got, want, rtol=5e-3, atol=1e-5)

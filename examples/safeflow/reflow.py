@@ -184,3 +184,25 @@ def screen_pairs(model: SafeFlowModel, cond: dict, z1: torch.Tensor, screen) -> 
                 hist = screen.check(c["hist_q"][i].double().numpy(), 1.0 / 50.0)
                 keep[s + i] = bool(rep.ok) or not bool(hist.ok)
     return keep
+
+
+def pair_skate(model: SafeFlowModel, skate, cond: dict, z1: torch.Tensor, batch: int = 2048) -> torch.Tensor:
+    """(N,) foot skating (:class:`guidance.FootSkate`) of each teacher sample's decoded 8 frames."""
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(z1), batch):
+            c = {k: v[s:s + batch] for k, v in cond.items()}
+            out.append(skate(*decoded_frames(model.decode_latent(c["hist"], z1[s:s + batch]), c,
+                                             model.feat_mean, model.feat_std)))
+    return torch.cat(out)
+
+
+def least_skating(skate_per_pair: torch.Tensor, pair_action: np.ndarray, share: float) -> torch.Tensor:
+    """Boolean mask (N,): within each action, the ``share`` of its pairs that skate least (ties kept),
+    so the filter selects the teacher's cleaner samples without changing the mix of actions."""
+    keep = torch.zeros(len(skate_per_pair), dtype=torch.bool)
+    for a in np.unique(pair_action):
+        idx = torch.from_numpy(np.flatnonzero(pair_action == a))
+        cut = torch.quantile(skate_per_pair[idx].double(), share).item()
+        keep[idx] = skate_per_pair[idx].double() <= cut
+    return keep

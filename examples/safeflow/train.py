@@ -25,8 +25,8 @@ from .features import decode
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
-from .reflow import (hard_pair_weights, pair_disagreement, reflow_loss, rollout_conditions, screen_pairs,
-                     teacher_pairs)
+from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, rollout_conditions,
+                     screen_pairs, teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
@@ -166,6 +166,9 @@ def main(argv=None) -> int:
     ap.add_argument("--student-skate", type=float, default=0.0,
                     help="reflow: weight of the foot skating (guidance.FootSkate: horizontal sole speed above "
                          "0.1 m/s while on the floor, squared) of the student's own decoded one-step sample (0 = off)")
+    ap.add_argument("--skate-filter", type=float, default=1.0,
+                    help="reflow: distil only this share of each action's data teacher pairs, those whose decoded "
+                         "sample skates least (guidance.FootSkate; 1 = all)")
     ap.add_argument("--dagger-rounds", type=int, default=1,
                     help="reflow: rounds of --student-rollouts teacher-labelled student states; the distillation "
                          "steps are split into rounds + 1 equal phases, a round after each phase but the last")
@@ -228,6 +231,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0):
         print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost and --student-skate >= 0", file=sys.stderr)
+        raise SystemExit(2)
+    if not 0.0 < args.skate_filter <= 1.0:
+        print("error: --skate-filter must be in (0, 1]", file=sys.stderr)
         raise SystemExit(2)
     if not 0.0 <= args.hard_pairs <= 1.0 or args.hard_refresh < 1:
         print("error: --hard-pairs must be in [0, 1] and --hard-refresh >= 1", file=sys.stderr)
@@ -503,6 +509,12 @@ def main(argv=None) -> int:
             cond = {k: v[keep] for k, v in cond.items()}
             pair_action = pair_action[keep.numpy()]
         _write_teacher_cache(args, model, gcfg, drawn, z0, z1, cond, pair_action)
+    if args.skate_filter < 1.0:
+        keep = least_skating(pair_skate(model, FootSkate(kin), cond, z1), pair_action, args.skate_filter)
+        log(f"skate filter: kept {int(keep.sum())}/{len(keep)} teacher pairs (the {args.skate_filter:.0%} of each "
+            f"action's that skate least)")
+        z0, z1, pair_action = z0[keep], z1[keep], pair_action[keep.numpy()]
+        cond = {k: v[keep] for k, v in cond.items()}
     for p in model.parameters():
         p.requires_grad_(True)
     model.train()
@@ -605,7 +617,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "student_cost", "student_skate", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
