@@ -21,7 +21,7 @@ import torch
 
 from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
                    prompt_actions, read_paraphrases, stand_pose, window_actions, with_mirrored)
-from .features import decode
+from .features import decode, euler_zyx_to_matrix
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
@@ -61,6 +61,22 @@ def _boost_factors(items, known: set) -> dict:
             raise SystemExit(2)
         out[action] = factor
     return out
+
+
+def foot_error(kin: G1Kinematics, fut_hat: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+    """(B,) mean squared distance, cm^2, between the soles of two unnormalised futures (B, 8, 56), each
+    integrated from the same last history frame (yaw and xy 0): the VAE's joints and root deltas are
+    reconstructed separately, and small errors in either put a planted foot somewhere else on every
+    frame (the round-trip skating of the eighth round); the feet's own positions tie them together."""
+    feet = [kin.link_index["left_ankle_roll_link"], kin.link_index["right_ankle_roll_link"]]
+    B = fut.shape[0]
+    zero_yaw, zero_xy = torch.zeros(B), torch.zeros(B, 2)
+    out = []
+    for f in (fut_hat, fut):
+        q, root, rpy = decode(f, zero_yaw, zero_xy)
+        _, p = kin(q, root, euler_zyx_to_matrix(rpy))
+        out.append(p[:, :, feet])
+    return (100.0 * (out[0] - out[1])).pow(2).sum(-1).mean((1, 2))
 
 
 def history_frames(feat: torch.Tensor) -> tuple:
@@ -154,6 +170,9 @@ def main(argv=None) -> int:
                     help="largest std of the history perturbation (normalised units) in VAE and flow training")
     ap.add_argument("--hist-drop", type=float, default=0.1, help="share of flow batches rows with the history dropped")
     ap.add_argument("--text-drop", type=float, default=0.1, help="share of rows with the null text (CFG)")
+    ap.add_argument("--vae-foot-weight", type=float, default=0.0,
+                    help="VAE: weight of the soles' position error (cm^2, train.foot_error) between the decoded and "
+                         "the true future (0 = off, the shipped VAE)")
     ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
     ap.add_argument("--student-rollouts", type=int, default=4096,
                     help="teacher conditions from the student's own rollouts, added halfway through reflow")
@@ -231,6 +250,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0):
         print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost and --student-skate >= 0", file=sys.stderr)
+        raise SystemExit(2)
+    if not args.vae_foot_weight >= 0:
+        print("error: --vae-foot-weight must be >= 0", file=sys.stderr)
         raise SystemExit(2)
     if not 0.0 < args.skate_filter <= 1.0:
         print("error: --skate-filter must be in (0, 1]", file=sys.stderr)
@@ -352,9 +374,12 @@ def main(argv=None) -> int:
         w[:, :2] = perturb(w[:, :2])
         mu, lv = vae.encode(w)
         z = mu + (0.5 * lv).exp() * torch.randn_like(mu)
-        rec = (((vae.decode(w[:, :2], z) - w[:, 2:]) ** 2) * fw).mean()
+        dec = vae.decode(w[:, :2], z)
+        rec = (((dec - w[:, 2:]) ** 2) * fw).mean()
         kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp())).sum(1).mean()
         loss = rec + beta * kl
+        if args.vae_foot_weight > 0:
+            loss = loss + args.vae_foot_weight * foot_error(kin, dec * std + mean, w[:, 2:] * std + mean).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -616,7 +641,7 @@ def main(argv=None) -> int:
                 "guidance": dataclasses.asdict(gcfg),
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
-                                                          "text_drop", "root_weight", "student_rollouts", "stand_rollout_share",
+                                                          "text_drop", "root_weight", "vae_foot_weight", "student_rollouts", "stand_rollout_share",
                                                           "student_frames", "dagger_rounds", "still_weight", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
