@@ -128,3 +128,23 @@ def test_pair_skate_decodes_each_teacher_sample_after_its_history(kin):
     got = pair_skate(Model(), FootSkate(kin), cond, z1, batch=2)
     want = torch.tensor([0.0, 2 * F * 0.4 ** 2, 2 * F * 0.1 ** 2])
     assert torch.allclose(got, want, rtol=5e-3, atol=1e-5)
+
+
+def test_vae_foot_error_is_zero_for_the_true_future_and_the_squared_shift_in_cm(kin):
+    """train.foot_error: a decoded future whose first root step is 1 cm longer puts both soles 1 cm
+    off on all 8 frames (1 cm^2); a knee bend moves one sole only, by the FK of the URDF chain."""
+    from examples.safeflow.train import foot_error
+
+    rng = np.random.default_rng(0)
+    fut = torch.zeros(2, F, 56)
+    fut[..., 7] = 0.78
+    fut[..., 10:33] = torch.from_numpy(rng.normal(size=(2, 1, 23)) * 0.1).float()
+    fut[..., 5] = 0.01
+    assert torch.allclose(foot_error(kin, fut, fut), torch.zeros(2))
+    shifted = fut.clone()
+    shifted[:, 0, 5] += 0.01
+    assert torch.allclose(foot_error(kin, shifted, fut), torch.ones(2), rtol=1e-3)
+    bent = fut.clone()
+    bent[..., 10 + 3] += 0.2  # the left knee
+    e = foot_error(kin, bent, fut)
+    assert torch.all(e > 1.0) and torch.all(e < 400.0)
