@@ -100,11 +100,13 @@ def main(argv=None) -> int:
     rows, series = {}, {}
     for label, variant in VARIANTS:
         gen = load_pretrained(variant)
-        jv, sc, acc_m, acc_x, com_m, com_x, mm, lat, sig, top1 = [], [], [], [], [], [], [], [], [], []
+        jv, sc, acc_m, acc_x, com_m, com_x, mm, lat, sig, top1, skate = [], [], [], [], [], [], [], [], [], [], []
         for i, (p, e) in enumerate(zip(prompts, emb)):
             seg = stream(gen, e, args.frames, seed=i, latencies=lat)
+            sole_xyz = fidelity.sole_positions(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz)
+            skate.append(fidelity.skate_speed(sole_xyz, seg.fps))
             if actions[i] is not None:
-                soles = fidelity.sole_heights(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz)
+                soles = sole_xyz[..., 2]
                 m = fidelity.measure(seg.joint_pos, seg.root_pos, seg.root_quat_wxyz, seg.fps, soles)
                 sig.append(fidelity.shows_action(actions[i], m))
                 if clf is not None:
@@ -122,18 +124,19 @@ def main(argv=None) -> int:
         rows[label] = dict(JV=np.mean(jv), SC=np.mean(sc), acc=np.mean(acc_m), accx=np.mean(acc_x),
                            com=np.mean(com_m), comx=np.mean(com_x), mm=np.mean(mm), med=np.median(lat),
                            p99=np.percentile(lat, 99), nfe=gen.nfe, sig=np.mean(sig) if sig else np.nan,
-                           top1=np.mean(top1) if top1 else np.nan)
+                           top1=np.mean(top1) if top1 else np.nan,
+                           skate=np.nanmedian(skate) if np.isfinite(skate).any() else np.nan)
         print(f"  {label}: done", file=sys.stderr)
     base = rows["Flow"]
     print(f"\n{len(prompts)} validation prompts x {args.frames} frames, 50 fps, torch threads = 1\n")
     print("| variant | NFE | JV % | SC % | JV/SC vs Flow | joint acc mean / max (rad/s²) | CoM speed mean / max (m/s) "
-          "| multimodality (rad) | step latency median / p99 (ms) | signature % | clf top-1 % |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| multimodality (rad) | step latency median / p99 (ms) | signature % | clf top-1 % | foot skate (m/s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for label, r in rows.items():
         ratio = lambda k: (r[k] / base[k]) if base[k] > 0 else float("nan")
         print(f"| {label} | {r['nfe']} | {100 * r['JV']:.2f} | {100 * r['SC']:.2f} | {ratio('JV'):.2f} / {ratio('SC'):.2f} "
               f"| {r['acc']:.1f} / {r['accx']:.0f} | {r['com']:.3f} / {r['comx']:.2f} | {r['mm']:.3f} "
-              f"| {r['med']:.1f} / {r['p99']:.1f} | {100 * r['sig']:.0f} | {100 * r['top1']:.0f} |")
+              f"| {r['med']:.1f} / {r['p99']:.1f} | {100 * r['sig']:.0f} | {100 * r['top1']:.0f} | {r['skate']:.3f} |")
     if args.heldout:
         from examples.safeflow.fidelity_eval import evaluate, summarise
 
