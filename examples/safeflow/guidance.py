@@ -183,11 +183,13 @@ class FootSkate(nn.Module):
     w_contact * relu(v_xy - speed_tol)^2, v_xy the horizontal speed (m/s) of the ankle-roll origin
     and w_contact = clamp(1 - h / contact_height, 0, 1) from the higher of the two frames' sole
     heights h (ankle-roll origin minus ``SOLE_BELOW_ANKLE``). A sole on the floor cannot slide on a
-    real robot; the real clips' soles move at a median 0.02-0.08 m/s while low (0.2 m/s in the
-    135 s dance), the generated ones at 0.2-0.6 m/s (eighth round). Zero on a segment whose feet
-    stay put or move only while lifted, so like the barriers it does not push a clean motion.
+    real robot; the real clips' soles on the floor move at a median 0.02-0.21 m/s per action, the
+    generated ones at 0.19-2.3 m/s (``fidelity.skate_speed``, eighth round). Zero on a segment whose
+    feet stay put or move only while lifted, so like the barriers it does not push a clean motion.
     Not in the paper, and not in the teacher's guidance: a loss on the NFE-1 student's sample
-    (``train.py --student-skate``)."""
+    (``train.py --student-skate``) and a filter of the teacher's pairs (``--skate-filter``). Measured
+    (examples/safeflow/README.md, eighth round): it halves the student's skating but the student pays
+    less by moving less (shallower squats) or by lifting both soles, so neither is in the recipe."""
 
     def __init__(self, kin: G1Kinematics, speed_tol: float = 0.1, contact_height: float = 0.05, fps: float = 50.0):
         super().__init__()

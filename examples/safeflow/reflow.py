@@ -65,7 +65,7 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     use_skate = skate is not None and skate_weight > 0
     if decoder is None or not (use_dec or use_cost or use_still or use_skate):
         return loss
-    fut_hat = decoder.decode_latent(hist, z_hat)  # decoded once for the three terms
+    fut_hat = decoder.decode_latent(hist, z_hat)  # decoded once for all the terms below
     if use_dec:
         with torch.no_grad():
             target = decoder.decode_latent(hist, z1)
