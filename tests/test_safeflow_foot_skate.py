@@ -63,24 +63,25 @@ def test_the_gradient_is_the_analytic_one(kin):
     assert g[2:-1].abs().max() < 1e-2 and float(g[0]) == 0.0           # the first history frame does not count
 
 
+class _ForwardDecoder:
+    """decode_latent: the pelvis moves z[:, 0] m forward per frame (feature 5), the pose and height
+    held at the history's (features 7 and 10:33 from the history's last frame)."""
+
+    feat_mean = torch.zeros(56)
+    feat_std = torch.ones(56)
+
+    def decode_latent(self, hist, z):
+        f = hist[:, -1:].repeat(1, F, 1).clone()
+        f[..., 5] = z[:, None, 0]
+        return f
+
+
 def test_reflow_loss_adds_the_skate_of_the_students_decoded_sample(kin):
     from examples.safeflow.reflow import reflow_loss
 
     class Field(torch.nn.Module):
         def forward(self, z, u, hist, text, *a):
             return torch.zeros_like(z)
-
-    class Decoder:
-        """decode_latent: the pelvis moves z[:, 0] m forward per frame (feature 5), the pose and
-        height held at the history's (features 7 and 10:33 from the history's last frame)."""
-
-        feat_mean = torch.zeros(56)
-        feat_std = torch.ones(56)
-
-        def decode_latent(self, hist, z):
-            f = hist[:, -1:].repeat(1, F, 1).clone()
-            f[..., 5] = z[:, None, 0]
-            return f
 
     q, root, rpy = _frames(kin)
     hist = torch.zeros(1, 2, 56)
@@ -90,9 +91,9 @@ def test_reflow_loss_adds_the_skate_of_the_students_decoded_sample(kin):
     z0 = torch.tensor([[0.01, 0.0]])  # 0.01 m per frame = 0.5 m/s
     args = (Field(), z0, torch.zeros(1, 2), hist, torch.zeros(1, 384))
     base = reflow_loss(*args, u0_frac=1.0)
-    got = reflow_loss(*args, u0_frac=1.0, decoder=Decoder(), skate=FootSkate(kin), skate_weight=0.5, cost_cond=cond)
+    got = reflow_loss(*args, u0_frac=1.0, decoder=_ForwardDecoder(), skate=FootSkate(kin), skate_weight=0.5, cost_cond=cond)
     assert float(got - base) == pytest.approx(0.5 * 2 * F * 0.4 ** 2, rel=5e-3)
-    off = reflow_loss(*args, u0_frac=1.0, decoder=Decoder(), skate=FootSkate(kin), skate_weight=0.0, cost_cond=cond)
+    off = reflow_loss(*args, u0_frac=1.0, decoder=_ForwardDecoder(), skate=FootSkate(kin), skate_weight=0.0, cost_cond=cond)
     assert torch.allclose(off, base)
 
 
@@ -110,22 +111,13 @@ def test_least_skating_keeps_each_actions_cleanest_share():
 def test_pair_skate_decodes_each_teacher_sample_after_its_history(kin):
     from examples.safeflow.reflow import pair_skate
 
-    class Model:
-        feat_mean = torch.zeros(56)
-        feat_std = torch.ones(56)
-
-        def decode_latent(self, hist, z):
-            f = hist[:, -1:].repeat(1, F, 1).clone()
-            f[..., 5] = z[:, None, 0]
-            return f
-
     q, root, rpy = _frames(kin)
     hist = torch.zeros(3, 2, 56)
     hist[..., 7] = root[0, 0, 2]
     cond = {"hist": hist, "hist_q": q[:, :2].repeat(3, 1, 1), "hist_root": root[:, :2].repeat(3, 1, 1),
             "hist_rpy": rpy[:, :2].repeat(3, 1, 1)}
     z1 = torch.tensor([[0.0], [0.01], [0.004]])  # 0, 0.5 and 0.2 m/s forward
-    got = pair_skate(Model(), FootSkate(kin), cond, z1, batch=2)
+    got = pair_skate(_ForwardDecoder(), FootSkate(kin), cond, z1, batch=2)
     want = torch.tensor([0.0, 2 * F * 0.4 ** 2, 2 * F * 0.1 ** 2])
     assert torch.allclose(got, want, rtol=5e-3, atol=1e-5)
 

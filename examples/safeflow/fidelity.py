@@ -113,15 +113,6 @@ class FootKinematics:
 _FEET: Optional[FootKinematics] = None
 
 
-def sole_heights(joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
-    """(T, 2) sole heights with a shared :class:`FootKinematics`."""
-    global _FEET
-    if _FEET is None:
-        _FEET = FootKinematics()
-    return _FEET.sole_heights(np.asarray(joint_pos, float), np.asarray(root_pos, float),
-                              np.asarray(root_quat_wxyz, float))
-
-
 def sole_positions(joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
     """(T, 2, 3) sole points with a shared :class:`FootKinematics`."""
     global _FEET
@@ -129,6 +120,11 @@ def sole_positions(joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
         _FEET = FootKinematics()
     return _FEET.sole_positions(np.asarray(joint_pos, float), np.asarray(root_pos, float),
                                 np.asarray(root_quat_wxyz, float))
+
+
+def sole_heights(joint_pos, root_pos, root_quat_wxyz) -> np.ndarray:
+    """(T, 2) sole heights with a shared :class:`FootKinematics`."""
+    return sole_positions(joint_pos, root_pos, root_quat_wxyz)[..., 2]
 
 
 SKATE_HEIGHT = 0.02  # m: a sole this low is on the floor for the skate measure

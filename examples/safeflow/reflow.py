@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from .generator import SafeFlowModel, integrate
-from .guidance import GuidanceConfig, PhysicsCost, decoded_cost, decoded_frames
+from .guidance import GuidanceConfig, PhysicsCost, decoded_frames
 
 
 def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance: GuidanceConfig,
@@ -71,11 +71,12 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
             target = decoder.decode_latent(hist, z1)
         err = (fut_hat - target) ** 2
         loss = loss + dec_weight * (err * (1 if feat_weight is None else feat_weight)).mean()
+    if use_cost or use_skate:  # the executed frames, decoded once for both costs
+        frames = decoded_frames(fut_hat, cost_cond, decoder.feat_mean, decoder.feat_std)
     if use_cost:
-        c = decoded_cost(cost, fut_hat, cost_cond, decoder.feat_mean, decoder.feat_std)
-        loss = loss + cost_weight * c.mean()
+        loss = loss + cost_weight * cost(*frames).mean()
     if use_skate:
-        loss = loss + skate_weight * skate(*decoded_frames(fut_hat, cost_cond, decoder.feat_mean, decoder.feat_std)).mean()
+        loss = loss + skate_weight * skate(*frames).mean()
     if use_still:
         m = still_mask
         loss = loss + still_weight * _root_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()

@@ -128,11 +128,6 @@ def _write_teacher_cache(args, model, gcfg, drawn: dict, z0, z1, cond, pair_acti
              pair_action=np.asarray(pair_action, dtype=str), **{f"cond_{k}": v.contiguous().numpy() for k, v in cond.items()})
 
 
-def _resumed_recipe(path: Path) -> dict:
-    """The training settings stored in a checkpoint (empty for one without them)."""
-    return dict(torch.load(path, map_location="cpu", weights_only=True).get("recipe", {}))
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--motions", type=Path, default=None)
@@ -281,7 +276,8 @@ def main(argv=None) -> int:
     t_start = time.time()
     log = lambda m: print(f"[{time.time() - t_start:6.0f} s] {m}", flush=True)
 
-    if args.resume and not args.mirror and _resumed_recipe(args.resume).get("mirror", False):
+    ck = torch.load(args.resume, map_location="cpu", weights_only=True) if args.resume else None
+    if ck is not None and not args.mirror and ck.get("recipe", {}).get("mirror", False):
         args.mirror = True  # the resumed VAE, flow and prompt bank were trained on the mirrored data
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
@@ -307,7 +303,6 @@ def main(argv=None) -> int:
     feat = torch.from_numpy(win.feat)
     ftr = feat[torch.from_numpy(tr)]
     if args.resume:
-        ck = torch.load(args.resume, map_location="cpu", weights_only=True)
         if args.fresh_flow:  # the resumed VAE and statistics, a new field (its text buffers copied)
             old = SafeFlowModel(**ck["config"])
             old.load_state_dict(ck["state_dict"])
