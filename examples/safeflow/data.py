@@ -421,6 +421,39 @@ def prompt_actions(win: "Windows", clips: list) -> dict:
     return out
 
 
+@dataclass
+class PromptBank:
+    """The training prompts in the order of the model's ``text_bank`` rows: the stand prompts
+    and stand paraphrases first, then every clip's prompts and its action's paraphrases."""
+    prompts: list        # [str]
+    stand_ids: list      # [int]: the stand prompts' rows
+    clip_ids: list       # [[int]] per clip: its prompts' rows
+    actions: list        # [set[str]] per row: the data actions it labels ("stand" for stand rows)
+
+
+def prompt_bank(clips: list, extra_prompts: Optional[dict] = None) -> PromptBank:
+    """The prompt bank of :func:`make_windows` (``extra_prompts``: action -> [paraphrases], sides
+    swapped on mirrored clips)."""
+    extra = extra_prompts or {}
+    prompts = list(STAND_PROMPTS) + [p for p in extra.get("stand", ()) if p not in STAND_PROMPTS]
+    index = {p: i for i, p in enumerate(prompts)}
+    stand_ids = list(range(len(prompts)))
+    actions = [{"stand"} for _ in prompts]
+    clip_ids = []
+    for c in clips:
+        ids = []
+        more = [swap_sides(p) if c.mirrored else p for p in extra.get(c.action, ())]
+        for p in list(c.prompts) + [p for p in more if p not in c.prompts]:
+            if p not in index:
+                index[p] = len(prompts)
+                prompts.append(p)
+                actions.append(set())
+            ids.append(index[p])
+            actions[index[p]].add(c.action)
+        clip_ids.append(ids)
+    return PromptBank(prompts, stand_ids, clip_ids, actions)
+
+
 def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, seed: int = 0,
                  onset_per_clip: int = 0, onset_share: float = 0.0, extra_prompts: Optional[dict] = None) -> Windows:
     """Sliding (2 + 8)-frame windows of every clip, labelled per window: quiet windows at clip
@@ -432,22 +465,15 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
     (sides swapped on mirrored clips)."""
     from .features import INCREMENTAL, encode, foot_contacts
 
-    prompts = list(STAND_PROMPTS) + [p for p in (extra_prompts or {}).get("stand", ()) if p not in STAND_PROMPTS]
-    index = {p: i for i, p in enumerate(prompts)}
-    stand_ids = list(range(len(prompts)))
+    bank = prompt_bank(clips, extra_prompts)
+    prompts, stand_ids = bank.prompts, bank.stand_ids
     feats, pids, cids, stands, onsets, actions = [], [], [], [], [], []
     L = T_HIST + T_FUT
     for ci, c in enumerate(clips):
         con = foot_contacts(kin, c.joint_pos, c.root_pos, c.root_quat, FPS)
         f = encode(c.joint_pos, c.root_pos, c.root_quat, con)
         quiet = _edge_runs(quiet_frames(c))
-        ids = []
-        extra = [swap_sides(p) if c.mirrored else p for p in (extra_prompts or {}).get(c.action, ())]
-        for p in list(c.prompts) + [p for p in extra if p not in c.prompts]:
-            if p not in index:
-                index[p] = len(prompts)
-                prompts.append(p)
-            ids.append(index[p])
+        ids = bank.clip_ids[ci]
         for s in range(0, len(f) - L + 1, stride):
             w = f[s:s + L].copy()
             w[0, INCREMENTAL] = w[1, INCREMENTAL]  # what inference sees for the first history frame

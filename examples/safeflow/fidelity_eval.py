@@ -115,10 +115,24 @@ def _median_or_nan(values: list) -> float:
     return float(np.median(finite)) if finite else float("nan")
 
 
+def signature_grid(rows: list[dict]) -> np.ndarray:
+    """(prompts, seeds) array of the signature outcomes of one variant's rows (NaN where a
+    (prompt, seed) rollout is missing; the first row of a repeated pair counts)."""
+    prompts = list(dict.fromkeys(r["prompt"] for r in rows))
+    seeds = list(dict.fromkeys(str(r.get("seed", "")) for r in rows))
+    g = np.full((len(prompts), len(seeds)), np.nan)
+    pi, si = {p: i for i, p in enumerate(prompts)}, {s: j for j, s in enumerate(seeds)}
+    for r in rows:
+        i, j = pi[r["prompt"]], si[str(r.get("seed", ""))]
+        if np.isnan(g[i, j]):
+            g[i, j] = float(r["signature"])
+    return g
+
+
 def summarise(rows: list[dict]) -> str:
     """Markdown table: per action and variant, signature share, classifier top-1 / top-3, JV, SC;
     the signature share of all rollouts with its Wilson 95 % interval and n."""
-    from .intervals import wilson
+    from .intervals import two_way_bootstrap, wilson
 
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     actions = list(dict.fromkeys(r["action"] for r in rows))
@@ -134,15 +148,17 @@ def summarise(rows: list[dict]) -> str:
             cells.append(f"{100 * sig:.0f} % / {100 * t1:.0f} % / {100 * t3:.0f} %")
         lines.append(f"| {a} | " + " | ".join(cells) + " |")
     lines.append("")
-    lines.append("| variant | rollouts (prompts, seeds) | signature shown | Wilson 95 % |")
-    lines.append("|---|---|---|---|")
+    lines.append("| variant | rollouts (prompts, seeds) | signature shown | Wilson 95 % | prompt x seed bootstrap 95 % |")
+    lines.append("|---|---|---|---|---|")
     for v in variants:
         rs = [r for r in rows if r["variant"] == v]
         k = int(sum(int(r["signature"]) for r in rs))
         lo, hi = wilson(k, len(rs))
+        blo, bhi = two_way_bootstrap(signature_grid(rs))
+        boot = f"[{100 * blo:.0f}, {100 * bhi:.0f}] %" if np.isfinite(blo) else "- (incomplete grid)"
         n_prompts, n_seeds = len({r["prompt"] for r in rs}), len({str(r.get("seed", "")) for r in rs})
         lines.append(f"| {v} | {len(rs)} ({n_prompts}, {n_seeds}) | {k} ({100 * k / len(rs):.0f} %) "
-                     f"| [{100 * lo:.0f}, {100 * hi:.0f}] % |")
+                     f"| [{100 * lo:.0f}, {100 * hi:.0f}] % | {boot} |")
     lines.append("")
     lines.append("| variant | JV % | JV pos / vel / acc % | SC % | stand drift 10 s (m, max over stand prompts) | step ms "
                  "| foot skate m/s (median of rollouts) |")

@@ -49,7 +49,7 @@ class VelocityField(nn.Module):
 
     def __init__(self, latent_dim: int = 64, n_tokens: int = 4, d_model: int = 128,
                  layers: int = 3, heads: int = 4, text_dim: int = 384, adaln: bool = False,
-                 text_bank: int = 0, text_tau: float = 0.05):
+                 text_bank: int = 0, text_tau: float = 0.05, text_keys: int = 0):
         super().__init__()
         self.latent_dim, self.n_tokens, self.adaln = latent_dim, n_tokens, adaln
         self.text_tau = text_tau
@@ -60,6 +60,13 @@ class VelocityField(nn.Module):
             self.register_buffer("text_bank", torch.zeros(text_bank, text_dim))
         else:
             self.text_bank = None
+        if text_bank and text_keys:
+            # more phrasings to match a prompt against (text_keys.py): key k reads as the bank
+            # row key_value[k], so the field still only ever sees mixes of its training prompts
+            self.register_buffer("key_bank", torch.zeros(text_keys, text_dim))
+            self.register_buffer("key_value", torch.zeros(text_keys, dtype=torch.long))
+        else:
+            self.key_bank = self.key_value = None
         self.tok = latent_dim // n_tokens
         self.z_in = nn.Linear(self.tok, d_model)
         self.text_in = nn.Linear(text_dim, d_model)
@@ -87,10 +94,14 @@ class VelocityField(nn.Module):
         return self.time_mlp(torch.cat([a.sin(), a.cos()], -1))
 
     def retrieve(self, text: torch.Tensor) -> torch.Tensor:
-        """(B, 384) prompt embeddings -> their soft nearest mix of ``text_bank`` rows, (B, 384)."""
-        bank = self.text_bank / self.text_bank.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        sim = (text / text.norm(dim=-1, keepdim=True).clamp_min(1e-6)) @ bank.T
-        return torch.softmax(sim / self.text_tau, -1) @ self.text_bank
+        """(B, 384) prompt embeddings -> their soft nearest mix of ``text_bank`` rows, (B, 384):
+        softmax(cosine / tau) over the keys (the bank itself, or ``key_bank``), each key read
+        as its bank row (``key_value``)."""
+        keys = self.text_bank if self.key_bank is None else self.key_bank
+        values = self.text_bank if self.key_value is None else self.text_bank[self.key_value]
+        keys = keys / keys.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        sim = (text / text.norm(dim=-1, keepdim=True).clamp_min(1e-6)) @ keys.T
+        return torch.softmax(sim / self.text_tau, -1) @ values
 
     def forward(self, z, u, hist, text, text_mask=None, hist_mask=None):
         """z (B, D), u (B,), hist (B, 2, 56), text (B, 384); text_mask (B,) bool, False = null

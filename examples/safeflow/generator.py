@@ -30,14 +30,16 @@ class SafeFlowModel(nn.Module):
     """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
 
     def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False,
-                 text_bank=0, text_tau=0.05):
+                 text_bank=0, text_tau=0.05, text_keys=0):
         super().__init__()
         self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
                            heads=heads, n_tokens=n_tokens, adaln=adaln)
         if text_bank:  # only in the config when used, so older checkpoints load unchanged
             self.config.update(text_bank=text_bank, text_tau=text_tau)
+        if text_bank and text_keys:
+            self.config.update(text_keys=text_keys)
         self.vae = MotionVAE(latent_dim, hidden)
-        kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau)
+        kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau, text_keys=text_keys)
         self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
         self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
         for name, shape in (("feat_mean", 56), ("feat_std", 56), ("z_mean", latent_dim), ("z_std", latent_dim)):

@@ -32,6 +32,23 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def two_way_bootstrap(grid: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap 95 % interval of the mean of a (prompts, seeds) grid of 0/1 outcomes,
+    resampling prompts and seeds independently (both with replacement). Rollouts are not
+    independent draws: one seed's noise gives near-identical rollouts for the phrasings of an
+    action (they read as nearly the same text), and one phrasing's seeds share its text, so a
+    binomial interval over all cells is too narrow."""
+    g = np.asarray(grid, dtype=float)
+    if g.ndim != 2 or g.size == 0 or not np.isfinite(g).all():
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    P, S = g.shape
+    rows, cols = rng.integers(0, P, (n, P)), rng.integers(0, S, (n, S))
+    means = np.array([g[np.ix_(r, c)].mean() for r, c in zip(rows, cols)])
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def _auc(score: np.ndarray, label: np.ndarray) -> float:
     from sklearn.metrics import roc_auc_score
 

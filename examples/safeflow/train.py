@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
-                   prompt_actions, read_paraphrases, stand_pose, window_actions, with_mirrored)
+                   prompt_actions, prompt_bank, read_paraphrases, stand_pose, window_actions, with_mirrored)
 from .features import decode, euler_zyx_to_matrix
 from .fk import G1Kinematics
 from .generator import SafeFlowModel
@@ -28,9 +28,9 @@ from .guidance import FootSkate, GuidanceConfig, PhysicsCost
 from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, rollout_conditions,
                      screen_pairs, teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts
+from .text_keys import KEYS, PARAPHRASES, key_table, with_keys
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
-PARAPHRASES = Path(__file__).resolve().parent / "paraphrases.tsv"
 
 
 def _embed(prompts: list) -> np.ndarray:
@@ -199,6 +199,8 @@ def main(argv=None) -> int:
     ap.add_argument("--onset-share", type=float, default=0.4, help="share of each action's draws from synthetic onsets")
     ap.add_argument("--paraphrases", type=Path, default=PARAPHRASES,
                     help="extra phrasings per data action (TSV action, prompt); 'none' for the labels only")
+    ap.add_argument("--text-keys", type=Path, default=KEYS,
+                    help="more phrasings to read a prompt by, attached to the saved checkpoint (text_keys.py); 'none' for none")
     ap.add_argument("--text-tau", type=float, default=0.05,
                     help="temperature of the soft nearest-prompt reading of the text (0: the raw embedding)")
     ap.add_argument("--cfg", type=float, nargs=2, default=(5.0, 3.0), metavar=("START", "END"),
@@ -629,7 +631,7 @@ def main(argv=None) -> int:
     # ---- save ------------------------------------------------------------------------------
     args.out.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
-    torch.save({"state_dict": sd, "config": model.config, "prompts": win.prompts,
+    saved = {"state_dict": sd, "config": model.config, "prompts": win.prompts,
                 "val_clips": list(VAL_CLIPS), "stand_prompts": list(STAND_PROMPTS),
                 "train_seconds": time.time() - t_start,
                 "cfg": list(args.cfg), "guidance_clamp": args.guidance_clamp, "lam_col": args.lam_col, "col_buffer": args.col_buffer,
@@ -642,8 +644,15 @@ def main(argv=None) -> int:
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
-                                                          "rollout_cfg")}},
-               args.out / "safeflow.pt")
+                                                          "rollout_cfg")}}
+    saved["recipe"]["text_keys"] = str(args.text_keys)
+    if str(args.text_keys) != "none" and model.flow.text_bank is not None:
+        phrasings = read_paraphrases(args.text_keys)
+        keys, values = key_table(prompt_bank(clips, extra), model.flow.text_bank.numpy(), phrasings,
+                                 _embed([p for ps in phrasings.values() for p in ps]))
+        saved = with_keys(saved, keys, values)
+        log(f"{len(keys) - len(win.prompts)} retrieval keys from {args.text_keys}")
+    torch.save(saved, args.out / "safeflow.pt")
     with open(args.out / "loss_curves.json", "w") as fh:
         json.dump({k: {"train": [float(f"{x:.4g}") for x in v[0]], "val": v[1]} for k, v in curves.items()}, fh)
     try:

@@ -1,0 +1,97 @@
+"""More phrasings to read a prompt by: retrieval keys for the velocity fields' prompt bank.
+
+The fields read a prompt as a softmax(cosine / tau) mix of their training prompts' embeddings
+(``VelocityField.retrieve``). With few training phrasings per action, MiniLM's cosine follows
+shared words more than meaning: "crawl ahead slowly" lands on the training prompt "walk ahead
+slowly". Keys add phrasings to match against (``text_keys.tsv``: action, phrasing) without
+adding anything the field has to learn: each key reads as the bank row *of its own action*
+nearest to it, so the field's input is still a mix of training prompts, and a checkpoint
+gains keys without retraining.
+
+    python -m examples.safeflow.text_keys --checkpoint CK/safeflow.pt --out CK2/safeflow.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from flowguard.errors import CalibrationFileError, InputValidationError
+
+from .data import PromptBank, default_motions_dir, load_clips, prompt_bank, read_paraphrases, with_mirrored
+
+HERE = Path(__file__).resolve().parent
+KEYS = HERE / "text_keys.tsv"
+PARAPHRASES = HERE / "paraphrases.tsv"
+
+
+def key_table(bank: PromptBank, bank_emb: np.ndarray, phrasings: dict, key_emb: np.ndarray):
+    """(keys (N + K, D), values (N + K,) int64): the N bank rows are their own keys; key phrasing
+    k of action a (``phrasings``: action -> [phrasings], in order, embedded as ``key_emb``)
+    reads as the bank row labelling a whose embedding is nearest to it (cosine)."""
+    rows = [(a, p) for a, ps in phrasings.items() for p in ps]
+    if len(rows) != len(key_emb):
+        raise InputValidationError(f"{len(rows)} key phrasings but {len(key_emb)} embeddings")
+    unit = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True).clip(1e-6)  # noqa: E731
+    bn, kn = unit(np.asarray(bank_emb, np.float64)), unit(np.asarray(key_emb, np.float64))
+    values = []
+    for (action, phrase), e in zip(rows, kn):
+        own = [i for i, acts in enumerate(bank.actions) if action in acts]
+        if not own:
+            raise InputValidationError(f"key {phrase!r}: no training prompt labels the action {action!r}")
+        values.append(own[int(np.argmax(bn[own] @ e))])
+    keys = np.concatenate([np.asarray(bank_emb, np.float32), np.asarray(key_emb, np.float32)])
+    return keys, np.r_[np.arange(len(bank_emb)), values].astype(np.int64)
+
+
+def with_keys(ck: dict, keys: np.ndarray, values: np.ndarray) -> dict:
+    """A checkpoint dict whose two velocity fields read prompts through ``keys`` / ``values``."""
+    if not ck["config"].get("text_bank"):
+        raise InputValidationError("the checkpoint has no prompt bank (trained with --text-tau 0)")
+    sd = {k: v for k, v in ck["state_dict"].items() if not k.endswith(("key_bank", "key_value"))}
+    for net in ("flow", "reflow"):
+        sd[f"{net}.key_bank"] = torch.from_numpy(np.ascontiguousarray(keys, np.float32))
+        sd[f"{net}.key_value"] = torch.from_numpy(np.ascontiguousarray(values, np.int64))
+    return {**ck, "state_dict": sd, "config": {**ck["config"], "text_keys": int(len(keys))}}
+
+
+def checkpoint_bank(ck: dict, motions: Optional[Path] = None, paraphrases: Path = PARAPHRASES) -> PromptBank:
+    """The checkpoint's prompt bank rebuilt from the clips' labels and the paraphrases; its
+    prompts must be the checkpoint's, row for row."""
+    clips = load_clips(motions or default_motions_dir())
+    if ck.get("recipe", {}).get("mirror", False):
+        clips = with_mirrored(clips)
+    bank = prompt_bank(clips, read_paraphrases(paraphrases))
+    if "prompts" in ck and list(ck["prompts"]) != bank.prompts:
+        raise CalibrationFileError("the checkpoint's prompts are not the bank rebuilt from the labels and "
+                                   "paraphrases (other data or another paraphrase file?)")
+    return bank
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--keys", type=Path, default=KEYS)
+    ap.add_argument("--motions", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from .train import _embed
+
+    ck = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    bank = checkpoint_bank(ck, args.motions)
+    phrasings = read_paraphrases(args.keys)
+    key_emb = _embed([p for ps in phrasings.values() for p in ps])
+    bank_emb = ck["state_dict"]["flow.text_bank"].numpy()
+    keys, values = key_table(bank, bank_emb, phrasings, key_emb)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(with_keys(ck, keys, values), args.out)
+    print(f"{len(keys) - len(bank_emb)} keys added to {len(bank_emb)} bank prompts -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
