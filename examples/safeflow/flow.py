@@ -87,6 +87,20 @@ class VelocityField(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
+    def load_from_shallower(self, state: dict) -> None:
+        """Load the state of a field with fewer AdaLN blocks (the student initialised from its
+        teacher): the shared entries are copied, and the extra blocks keep their adaLN-Zero
+        initialisation, whose zero gates make each of them the identity, so the deeper field
+        starts as exactly the shallower one."""
+        if not self.adaln:
+            raise ValueError("only AdaLN fields can be deepened (their extra blocks start as the identity)")
+        try:
+            missing, unexpected = self.load_state_dict(state, strict=False)
+        except RuntimeError as exc:  # a tensor of another size
+            raise ValueError(f"not a shallower field of the same shape: {str(exc).splitlines()[-1].strip()}") from exc
+        if unexpected or any(not k.startswith("blocks.") for k in missing):
+            raise ValueError(f"not a shallower field of the same shape: missing {missing[:3]}, unexpected {unexpected[:3]}")
+
     def _time(self, u: torch.Tensor) -> torch.Tensor:
         half = 32
         freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=u.dtype) / half)

@@ -30,7 +30,7 @@ class SafeFlowModel(nn.Module):
     """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
 
     def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False,
-                 text_bank=0, text_tau=0.05, text_keys=0):
+                 text_bank=0, text_tau=0.05, text_keys=0, reflow_layers=None):
         super().__init__()
         self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
                            heads=heads, n_tokens=n_tokens, adaln=adaln)
@@ -38,10 +38,12 @@ class SafeFlowModel(nn.Module):
             self.config.update(text_bank=text_bank, text_tau=text_tau)
         if text_bank and text_keys:
             self.config.update(text_keys=text_keys)
+        if reflow_layers is not None and reflow_layers != layers:  # a deeper (or shallower) NFE-1 student
+            self.config.update(reflow_layers=reflow_layers)
         self.vae = MotionVAE(latent_dim, hidden)
         kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau, text_keys=text_keys)
         self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
-        self.reflow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
+        self.reflow = VelocityField(latent_dim, n_tokens, d_model, reflow_layers or layers, heads, **kw)
         for name, shape in (("feat_mean", 56), ("feat_std", 56), ("z_mean", latent_dim), ("z_std", latent_dim)):
             self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
         # the data's standing pose (data.StandPose: 29 joints, height, roll, pitch); all zero in

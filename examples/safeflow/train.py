@@ -160,6 +160,8 @@ def main(argv=None) -> int:
     ap.add_argument("--legacy", action="store_true",
                     help="the first model's recipe: one text token, uniform windows, no synthetic stand, no history noise")
     ap.add_argument("--layers", type=int, default=3)
+    ap.add_argument("--reflow-layers", type=int, default=None,
+                    help="the NFE-1 student's depth (default: the flow's); deeper starts as the flow plus identity blocks")
     ap.add_argument("--synthetic-stand", type=int, default=6000, help="static stand windows added to the data")
     ap.add_argument("--hist-noise", type=float, default=0.3,
                     help="largest std of the history perturbation (normalised units) in VAE and flow training")
@@ -301,7 +303,8 @@ def main(argv=None) -> int:
 
     curves = {}
     model = SafeFlowModel(layers=args.layers, d_model=args.d_model, adaln=not args.legacy,
-                          text_bank=len(win.prompts) if args.text_tau > 0 else 0, text_tau=args.text_tau or 0.05)
+                          text_bank=len(win.prompts) if args.text_tau > 0 else 0, text_tau=args.text_tau or 0.05,
+                          reflow_layers=args.reflow_layers)
     feat = torch.from_numpy(win.feat)
     ftr = feat[torch.from_numpy(tr)]
     if args.resume:
@@ -319,6 +322,13 @@ def main(argv=None) -> int:
         else:
             model = SafeFlowModel(**ck["config"])
             model.load_state_dict(ck["state_dict"])
+            if args.reflow_layers and args.reflow_layers != len(model.reflow.blocks):
+                if args.student_init == "resumed":
+                    raise SystemExit("--reflow-layers changes the student's depth: use --student-init flow")
+                deeper = SafeFlowModel(**{**model.config, "reflow_layers": args.reflow_layers})
+                deeper.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("reflow.")},
+                                       strict=False)
+                model = deeper
         args.vae_steps = 0
         if not (args.continue_flow or args.fresh_flow):
             args.flow_steps = 0
@@ -541,7 +551,10 @@ def main(argv=None) -> int:
         p.requires_grad_(True)
     model.train()
     if args.student_init == "flow" or not args.resume:
-        model.reflow.load_state_dict(model.flow.state_dict())
+        if len(model.reflow.blocks) == len(model.flow.blocks):
+            model.reflow.load_state_dict(model.flow.state_dict())
+        else:  # a deeper student: the flow plus identity blocks
+            model.reflow.load_from_shallower(model.flow.state_dict())
     else:
         log("reflow: the resumed checkpoint's student is trained on (warm start)")
     for p in model.vae.parameters():  # the decoded-future loss reads the VAE, it does not train it
@@ -644,7 +657,7 @@ def main(argv=None) -> int:
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
-                                                          "rollout_cfg")}}
+                                                          "rollout_cfg", "reflow_layers")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.flow.text_bank is not None:
         phrasings = read_paraphrases(args.text_keys)
