@@ -325,7 +325,8 @@ def main(argv=None) -> int:
             if args.reflow_layers and args.reflow_layers != len(model.reflow.blocks):
                 if args.student_init == "resumed":
                     raise SystemExit("--reflow-layers changes the student's depth: use --student-init flow")
-                deeper = SafeFlowModel(**{**model.config, "reflow_layers": args.reflow_layers})
+                with torch.random.fork_rng():  # building it must not shift the draws that follow
+                    deeper = SafeFlowModel(**{**model.config, "reflow_layers": args.reflow_layers})
                 deeper.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("reflow.")},
                                        strict=False)
                 model = deeper
