@@ -311,14 +311,16 @@ def main(argv=None) -> int:
         if args.fresh_flow:  # the resumed VAE and statistics, a new field (its text buffers copied)
             old = SafeFlowModel(**ck["config"])
             old.load_state_dict(ck["state_dict"])
-            model = SafeFlowModel(**{**ck["config"], "layers": args.layers, "d_model": args.d_model})
+            model = SafeFlowModel(**{**ck["config"], "layers": args.layers, "d_model": args.d_model,
+                                     "reflow_layers": args.reflow_layers})
             model.vae.load_state_dict(old.vae.state_dict())
             for name in ("feat_mean", "feat_std", "z_mean", "z_std", "stand_pose"):
                 getattr(model, name).copy_(getattr(old, name))
             for net in (model.flow, model.reflow):
                 net.text_mean.copy_(old.flow.text_mean)
-                if net.text_bank is not None:
-                    net.text_bank.copy_(old.flow.text_bank)
+                for name in ("text_bank", "key_bank", "key_value"):  # the prompt bank and its retrieval keys
+                    if getattr(net, name) is not None:
+                        getattr(net, name).copy_(getattr(old.flow, name))
         else:
             model = SafeFlowModel(**ck["config"])
             model.load_state_dict(ck["state_dict"])
