@@ -100,3 +100,21 @@ def test_the_rebuilt_prompt_bank_is_the_shipped_checkpoints_and_every_key_action
     assert {"stand"} == set().union(*(bank.actions[i] for i in bank.stand_ids))
     labelled = set().union(*bank.actions)
     assert set(read_paraphrases(KEYS)) <= labelled
+
+
+def test_read_as_sums_the_retrieval_weight_per_evaluation_action():
+    from examples.safeflow.text_keys import read_as
+
+    bank, emb = _bank()
+    f = VelocityField(adaln=True, text_bank=4, text_tau=0.05)
+    f.text_bank.copy_(torch.from_numpy(emb))
+    accepted = {"walk": ("walk",), "crawl": ("crawl",), "stand": ("stand",)}
+    q = torch.from_numpy(np.stack([emb[2], _unit(emb[0] + emb[1])]).astype(np.float32))
+    crawl, between_walks = read_as(f, bank, q, accepted)
+    assert crawl["crawl"] > 0.99
+    # halfway between the two walk prompts: both walk rows' weight lands on "walk"
+    assert between_walks["walk"] > 0.99 and sum(between_walks.values()) == pytest.approx(1.0)
+    # a row that labels two actions splits its weight between them
+    shared = PromptBank(bank.prompts, bank.stand_ids, bank.clip_ids, [{"walk"}, {"walk", "crawl"}, {"crawl"}, {"stand"}])
+    (m,) = read_as(f, shared, torch.from_numpy(emb[1:2]), accepted)
+    assert m["walk"] == pytest.approx(0.5, abs=1e-3) and m["crawl"] == pytest.approx(0.5, abs=1e-3)

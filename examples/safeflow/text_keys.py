@@ -9,6 +9,7 @@ nearest to it, so the field's input is still a mix of training prompts, and a ch
 gains keys without retraining.
 
     python -m examples.safeflow.text_keys --checkpoint CK/safeflow.pt --out CK2/safeflow.pt
+    python -m examples.safeflow.text_keys --report [--checkpoint CK]   # how the dev / held-out phrasings read
 """
 
 from __future__ import annotations
@@ -72,17 +73,68 @@ def checkpoint_bank(ck: dict, motions: Optional[Path] = None, paraphrases: Path 
     return bank
 
 
+def read_as(net, bank: PromptBank, embeddings: torch.Tensor, accepted: dict) -> list[dict]:
+    """Per prompt embedding (P, 384), the retrieval weight ``net`` (a VelocityField with a bank)
+    puts on each evaluation action, summed over the bank rows that label it (``accepted``:
+    evaluation action -> the data actions it stands for; a row labelling several actions splits
+    its weight; data actions outside ``accepted`` keep their own name)."""
+    keys = net.text_bank if net.key_bank is None else net.key_bank
+    rows = torch.arange(len(net.text_bank)) if net.key_value is None else net.key_value
+    unit = lambda x: x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # noqa: E731
+    with torch.no_grad():
+        w = torch.softmax(unit(embeddings) @ unit(keys).T / net.text_tau, -1)
+    name = {d: a for a, ds in accepted.items() for d in ds}
+    out = []
+    for wi in w:
+        mass: dict = {}
+        for k, row in enumerate(rows.tolist()):
+            acts = bank.actions[row]
+            for d in acts:
+                a = name.get(d, d)
+                mass[a] = mass.get(a, 0.0) + float(wi[k]) / len(acts)
+        out.append(mass)
+    return out
+
+
+def report(ck: dict, bank: PromptBank, sets: dict) -> str:
+    """Markdown: per prompt set, how many phrasings read mostly as their own action, and the others."""
+    from .fidelity import ACCEPTED
+    from .generator import SafeFlowModel
+    from .train import _embed
+
+    model = SafeFlowModel(**ck["config"])
+    model.load_state_dict(ck["state_dict"])
+    lines = []
+    for set_name, rows in sets.items():
+        reads = read_as(model.reflow, bank, torch.from_numpy(_embed([p for _, p in rows])), ACCEPTED)
+        right = [max(m, key=m.get) == a for (a, _), m in zip(rows, reads)]
+        lines.append(f"{set_name}: {sum(right)} of {len(rows)} phrasings read mostly as their own action")
+        for (a, prompt), m, ok in zip(rows, reads, right):
+            if not ok or m.get(a, 0.0) < 0.6:
+                top = ", ".join(f"{k} {100 * v:.0f} %" for k, v in sorted(m.items(), key=lambda kv: -kv[1])[:3])
+                lines.append(f"  {a}: {prompt!r} -> {top}")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, required=True)
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, default=HERE / "checkpoint" / "safeflow.pt")
+    ap.add_argument("--out", type=Path, default=None, help="write the checkpoint with the keys here")
+    ap.add_argument("--report", action="store_true",
+                    help="print how the checkpoint reads the dev and held-out phrasings (action weights)")
     ap.add_argument("--keys", type=Path, default=KEYS)
     ap.add_argument("--motions", type=Path, default=None)
     args = ap.parse_args(argv)
+    from .fidelity import read_prompt_set
     from .train import _embed
 
     ck = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
     bank = checkpoint_bank(ck, args.motions)
+    if args.report:
+        print(report(ck, bank, {n: read_prompt_set(HERE / f"{n}_prompts.tsv") for n in ("dev", "heldout")}))
+        return 0
+    if args.out is None:
+        ap.error("--out is required unless --report")
     phrasings = read_paraphrases(args.keys)
     key_emb = _embed([p for ps in phrasings.values() for p in ps])
     bank_emb = ck["state_dict"]["flow.text_bank"].numpy()
