@@ -107,15 +107,22 @@ class VelocityField(nn.Module):
         a = 100.0 * u[:, None] * freqs[None]
         return self.time_mlp(torch.cat([a.sin(), a.cos()], -1))
 
-    def retrieve(self, text: torch.Tensor) -> torch.Tensor:
-        """(B, 384) prompt embeddings -> their soft nearest mix of ``text_bank`` rows, (B, 384):
-        softmax(cosine / tau) over the keys (the bank itself, or ``key_bank``), each key read
-        as its bank row (``key_value``)."""
+    def key_rows(self) -> torch.Tensor:
+        """(K,) the bank row each retrieval key reads as (the bank's own rows without keys)."""
+        return torch.arange(len(self.text_bank)) if self.key_value is None else self.key_value
+
+    def retrieval_weights(self, text: torch.Tensor) -> torch.Tensor:
+        """(B, 384) prompt embeddings -> (B, K) softmax(cosine / tau) over the keys (the bank
+        itself, or ``key_bank``); key k reads as bank row ``key_rows()[k]``."""
         keys = self.text_bank if self.key_bank is None else self.key_bank
-        values = self.text_bank if self.key_value is None else self.text_bank[self.key_value]
         keys = keys / keys.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         sim = (text / text.norm(dim=-1, keepdim=True).clamp_min(1e-6)) @ keys.T
-        return torch.softmax(sim / self.text_tau, -1) @ values
+        return torch.softmax(sim / self.text_tau, -1)
+
+    def retrieve(self, text: torch.Tensor) -> torch.Tensor:
+        """(B, 384) prompt embeddings -> their soft nearest mix of ``text_bank`` rows, (B, 384)."""
+        values = self.text_bank if self.key_value is None else self.text_bank[self.key_value]
+        return self.retrieval_weights(text) @ values
 
     def forward(self, z, u, hist, text, text_mask=None, hist_mask=None):
         """z (B, D), u (B,), hist (B, 2, 56), text (B, 384); text_mask (B,) bool, False = null

@@ -78,11 +78,9 @@ def read_as(net, bank: PromptBank, embeddings: torch.Tensor, accepted: dict) -> 
     puts on each evaluation action, summed over the bank rows that label it (``accepted``:
     evaluation action -> the data actions it stands for; a row labelling several actions splits
     its weight; data actions outside ``accepted`` keep their own name)."""
-    keys = net.text_bank if net.key_bank is None else net.key_bank
-    rows = torch.arange(len(net.text_bank)) if net.key_value is None else net.key_value
-    unit = lambda x: x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # noqa: E731
     with torch.no_grad():
-        w = torch.softmax(unit(embeddings) @ unit(keys).T / net.text_tau, -1)
+        w = net.retrieval_weights(embeddings)
+    rows = net.key_rows()
     name = {d: a for a, ds in accepted.items() for d in ds}
     out = []
     for wi in w:
