@@ -7,8 +7,8 @@ import pytest
 
 from examples.safeflow import rule_calibration as rc
 from examples.safeflow.data import default_motions_dir, load_clips
-from examples.safeflow.fidelity import (REDERIVED_V2, RULE_SETS, RULES_V1, THRESHOLDS_V1, Measures, rule_from_thresholds,
-                                        shows_action)
+from examples.safeflow.fidelity import (PELVIS_FLOOR, REDERIVED_V2, RULE_SETS, RULES_V1, THRESHOLDS_V1, Measures,
+                                        rule_from_thresholds, shows_action)
 
 MOTIONS = default_motions_dir()
 needs_motions = pytest.mark.skipif(not (MOTIONS / "labels.tsv").exists(),
@@ -77,3 +77,20 @@ def test_v2_rules_hold_on_their_own_real_windows_and_rarely_on_others(windows):
     off = [v2[a][b] for a in rc.ACTIONS for b in v2[a] if b not in (a, "other")]
     assert np.mean(off) < 0.15, f"mean off-diagonal pass rate {np.mean(off):.2f}"
     assert v2["side_jump"]["side_jump"] >= 0.8 and v1["side_jump"]["side_jump"] <= 0.5  # what v2 was for
+
+
+def test_v3_is_v2_with_the_pelvis_above_the_floor():
+    # the tenth round's ensemble teacher "crawled" with the pelvis 0.4 m under the floor: v2 counted it
+    dive = _m(pelvis_min=-0.4, drift=1.9, flight_frames=30)
+    assert shows_action("crawl", dive, rules="v2") and not shows_action("crawl", dive, rules="v3")
+    crawl = _m(pelvis_min=0.35, drift=0.8)
+    assert shows_action("crawl", crawl, rules="v3")
+    assert not shows_action("crawl", _m(pelvis_min=PELVIS_FLOOR - 1e-3), rules="v3")
+    assert set(RULE_SETS["v3"]) == set(RULES_V1)
+
+
+@needs_motions
+def test_v3_agrees_with_v2_on_every_real_window(windows):
+    # no real clip puts the pelvis near the floor (lowest 0.24 m), so the guard removes no real window
+    assert rc.confusion(RULE_SETS["v3"], windows) == rc.confusion(RULE_SETS["v2"], windows)
+    assert min(w.measures.pelvis_min for w in windows) > 2 * PELVIS_FLOOR

@@ -298,14 +298,30 @@ def _rules_v2() -> dict:
 
 
 RULES_V2 = _rules_v2()
-RULE_SETS = {"v1": RULES_V1, "v2": RULES_V2}
-DEFAULT_RULES = "v2"
+
+# v3 (tenth round): v2 with a floor guard on every rule. A rollout whose pelvis frame goes below
+# 0.1 m has the pelvis in the floor (the URDF puts the pelvis's centre of mass 7.6 cm below its
+# frame; the lowest pelvis of any real clip is 0.24 m, a deep squat), which a kinematic rollout can
+# do and a robot cannot: such a rollout shows no action. v2's "crawl = pelvis <= 0.45 m" counted
+# the floor dives of the tenth round's ensemble teacher (18 of its 25 held-out crawls) as crawls.
+# On the real clips v3 and v2 agree window for window (tests/test_safeflow_rules_real.py).
+PELVIS_FLOOR = 0.1
+
+
+def _above_floor(rule):
+    return lambda m: m.pelvis_min >= PELVIS_FLOOR and rule(m)
+
+
+RULES_V3 = {a: _above_floor(r) for a, r in RULES_V2.items()}
+RULE_SETS = {"v1": RULES_V1, "v2": RULES_V2, "v3": RULES_V3}
+DEFAULT_RULES = "v3"
 RULES = RULE_SETS[DEFAULT_RULES]
 
 
 def shows_action(action: str, m: Measures, rules: str = DEFAULT_RULES) -> bool:
     """True when ``m`` shows the physical signature of ``action`` (a key of :data:`RULES`) under
-    the rule set ``rules`` ("v1": hand-set on whole clips; "v2": re-derived on real 6 s windows)."""
+    the rule set ``rules`` ("v1": hand-set on whole clips; "v2": re-derived on real 6 s windows;
+    "v3", the default: v2 and the pelvis above the floor, :data:`PELVIS_FLOOR`)."""
     if rules not in RULE_SETS:
         raise KeyError(f"no rule set {rules!r}; known: {sorted(RULE_SETS)}")
     if action not in RULE_SETS[rules]:

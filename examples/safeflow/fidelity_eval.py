@@ -20,8 +20,8 @@ rank of the prompt's action (1 = top-1), and JV (position, velocity, acceleratio
 of frames from ``flowguard.KinematicScreen.for_g1()``, and ``skate_speed`` (``fidelity.skate_speed``: the
 median horizontal speed of a sole on the floor, m/s). Stand prompts also get a 10 s (500-frame)
 rollout whose largest horizontal root distance from the start is ``stand_drift_10s``.
-``signature`` is the verdict of the ``--rules`` set (default v2, re-derived on real 6 s windows);
-``signature_v1`` / ``signature_v2`` are both rule sets' verdicts, for comparison with earlier CSVs (v1).
+``signature`` is the verdict of the ``--rules`` set (default v3: v2, re-derived on real 6 s windows, with the pelvis
+above the floor); ``signature_v1`` / ``_v2`` / ``_v3`` are every rule set's verdicts, for comparison with earlier CSVs.
 """
 
 from __future__ import annotations
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
                     help="override GuidanceConfig fields of the checkpoint's teacher (e.g. lam_stab=0.1)")
     ap.add_argument("--rules", choices=sorted(RULE_SETS), default=DEFAULT_RULES,
                     help="signature rule set of the 'signature' column (v1: hand-set, earlier results; v2: "
-                         "re-derived on real 6 s windows, rule_calibration.py)")
+                         "re-derived on real 6 s windows, rule_calibration.py; v3: v2 with the pelvis above the floor)")
     args = ap.parse_args(argv)
     if args.rescore is not None:
         rows = []

@@ -151,12 +151,69 @@ class VelocityField(nn.Module):
         return self.out(self.norm(x[:, :self.n_tokens])).reshape(B, -1)
 
 
+class FlowEnsemble(nn.Module):
+    """The mean velocity of independently trained fields on one VAE latent (a deep ensemble).
+
+    Measured (examples/safeflow/README.md, tenth round): four flows that differ only in their
+    training seed each show a different subset of the actions (dev fidelity 49-63 %); the mean of
+    their velocities shows more than any of them. The members share the prompt bank, its keys
+    and the text centring (checked when the ensemble is assembled, ``ensemble.py``), so the text
+    buffers and the retrieval are read from the first member.
+    """
+
+    def __init__(self, members: list[VelocityField]):
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError("an ensemble needs at least two fields")
+        self.members = nn.ModuleList(members)
+
+    def forward(self, z, u, hist, text, text_mask=None, hist_mask=None):
+        v = self.members[0](z, u, hist, text, text_mask, hist_mask)
+        for m in self.members[1:]:
+            v = v + m(z, u, hist, text, text_mask, hist_mask)
+        return v / len(self.members)
+
+    # the shared text pathway, read from the first member
+    @property
+    def adaln(self) -> bool:
+        return self.members[0].adaln
+
+    @property
+    def text_bank(self):
+        return self.members[0].text_bank
+
+    @property
+    def key_bank(self):
+        return self.members[0].key_bank
+
+    @property
+    def key_value(self):
+        return self.members[0].key_value
+
+    @property
+    def text_mean(self):
+        return self.members[0].text_mean
+
+    @property
+    def text_tau(self) -> float:
+        return self.members[0].text_tau
+
+    def key_rows(self) -> torch.Tensor:
+        return self.members[0].key_rows()
+
+    def retrieval_weights(self, text: torch.Tensor) -> torch.Tensor:
+        return self.members[0].retrieval_weights(text)
+
+    def retrieve(self, text: torch.Tensor) -> torch.Tensor:
+        return self.members[0].retrieve(text)
+
+
 def cfg_scale(u, start: torch.Tensor, end: torch.Tensor):
     """CFG scale decaying linearly from ``start`` (u = 0) to ``end`` (u = 1)."""
     return start + (end - start) * u
 
 
-def guided_cfg_velocity(model: VelocityField, z, u, hist, text, cfg_start, cfg_end):
+def guided_cfg_velocity(model: VelocityField | FlowEnsemble, z, u, hist, text, cfg_start, cfg_end):
     """v_uncond + s(u) (v_cond - v_uncond); rows with s = 1 everywhere skip the unconditional pass."""
     B = z.shape[0]
     if not isinstance(u, torch.Tensor) or u.ndim == 0:

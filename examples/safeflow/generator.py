@@ -14,7 +14,7 @@ from flowguard.protocols import Segment
 from .data import FPS, T_FUT, T_HIST
 from .features import decode, euler_zyx_to_quat, history_features, quat_to_euler_zyx
 from .fk import G1Kinematics
-from .flow import VelocityField, guided_cfg_velocity
+from .flow import FlowEnsemble, VelocityField, guided_cfg_velocity
 from .guidance import GuidanceConfig, PhysicsCost, guidance_term, joint_limits
 from .vae import MotionVAE
 
@@ -30,7 +30,7 @@ class SafeFlowModel(nn.Module):
     """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
 
     def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False,
-                 text_bank=0, text_tau=0.05, text_keys=0, reflow_layers=None):
+                 text_bank=0, text_tau=0.05, text_keys=0, reflow_layers=None, flow_members=1):
         super().__init__()
         self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
                            heads=heads, n_tokens=n_tokens, adaln=adaln)
@@ -40,9 +40,15 @@ class SafeFlowModel(nn.Module):
             self.config.update(text_keys=text_keys)
         if reflow_layers is not None and reflow_layers != layers:  # a deeper (or shallower) NFE-1 student
             self.config.update(reflow_layers=reflow_layers)
+        if flow_members > 1:  # the teacher is an ensemble of fields (ensemble.py)
+            self.config.update(flow_members=flow_members)
         self.vae = MotionVAE(latent_dim, hidden)
         kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau, text_keys=text_keys)
-        self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
+        if flow_members > 1:
+            self.flow: VelocityField | FlowEnsemble = FlowEnsemble(
+                [VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw) for _ in range(flow_members)])
+        else:
+            self.flow = VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw)
         self.reflow = VelocityField(latent_dim, n_tokens, d_model, reflow_layers or layers, heads, **kw)
         for name, shape in (("feat_mean", 56), ("feat_std", 56), ("z_mean", latent_dim), ("z_std", latent_dim)):
             self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))

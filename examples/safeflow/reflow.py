@@ -13,8 +13,10 @@ from .guidance import GuidanceConfig, PhysicsCost, decoded_frames
 
 
 def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance: GuidanceConfig,
-                  nfe: int = 10, batch: int = 512, seed: int = 0, log=print) -> tuple:
-    """Run the guided teacher on every row of ``cond`` (dict of (N, ...) tensors); returns (z0, z1)."""
+                  nfe: int = 10, batch: int = 512, seed: int = 0, log=print, guided: bool = True) -> tuple:
+    """Run the guided teacher on every row of ``cond`` (dict of (N, ...) tensors); returns (z0, z1).
+    ``guided=False``: the CFG flow alone, without the physics term (the student then meets the
+    physics cost only through its own loss, ``train.py --student-cost``)."""
     g = torch.Generator().manual_seed(seed)
     N = cond["hist"].shape[0]
     z0 = torch.randn(N, model.config["latent_dim"], generator=g)
@@ -22,7 +24,7 @@ def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance:
     t0 = time.time()
     for s in range(0, N, batch):
         c = {k: v[s:s + batch] for k, v in cond.items()}
-        z1[s:s + batch] = integrate(model, model.flow, z0[s:s + batch], c, nfe, (cost, guidance)).detach()
+        z1[s:s + batch] = integrate(model, model.flow, z0[s:s + batch], c, nfe, (cost, guidance) if guided else None).detach()
         if s // batch % 10 == 0:
             log(f"  teacher {s + batch}/{N} pairs, {time.time() - t0:.0f} s")
     return z0, z1

@@ -54,7 +54,9 @@ def with_keys(ck: dict, keys: np.ndarray, values: np.ndarray) -> dict:
     if not ck["config"].get("text_bank"):
         raise InputValidationError("the checkpoint has no prompt bank (trained with --text-tau 0)")
     sd = {k: v for k, v in ck["state_dict"].items() if not k.endswith(("key_bank", "key_value"))}
-    for net in ("flow", "reflow"):
+    members = int(ck["config"].get("flow_members", 1))
+    nets = ["reflow"] + (["flow"] if members == 1 else [f"flow.members.{i}" for i in range(members)])
+    for net in nets:
         sd[f"{net}.key_bank"] = torch.from_numpy(np.ascontiguousarray(keys, np.float32))
         sd[f"{net}.key_value"] = torch.from_numpy(np.ascontiguousarray(values, np.int64))
     return {**ck, "state_dict": sd, "config": {**ck["config"], "text_keys": int(len(keys))}}
@@ -135,7 +137,7 @@ def main(argv=None) -> int:
         ap.error("--out is required unless --report")
     phrasings = read_paraphrases(args.keys)
     key_emb = _embed([p for ps in phrasings.values() for p in ps])
-    bank_emb = ck["state_dict"]["flow.text_bank"].numpy()
+    bank_emb = ck["state_dict"]["reflow.text_bank"].numpy()  # the student and every teacher field share it
     keys, values = key_table(bank, bank_emb, phrasings, key_emb)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(with_keys(ck, keys, values), args.out)

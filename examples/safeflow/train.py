@@ -23,6 +23,8 @@ from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_d
                    prompt_actions, prompt_bank, read_paraphrases, stand_pose, window_actions, with_mirrored)
 from .features import decode, euler_zyx_to_matrix
 from .fk import G1Kinematics
+from .ensemble import storage_state_dict
+from .flow import FlowEnsemble
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
 from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, rollout_conditions,
@@ -101,6 +103,8 @@ def _cache_meta(args, model, gcfg, cond: dict) -> str:
     the settings, the guidance and the teacher's weights."""
     meta = {k: getattr(args, k) for k in _CACHE_KEYS}
     meta.update(guidance=dataclasses.asdict(gcfg), flow=_digest(model.flow.state_dict()), cond=_digest(cond))
+    if args.unguided_teacher:  # only when set, so caches written before the option still match
+        meta.update(unguided_teacher=True)
     return json.dumps(meta, sort_keys=True, default=list)
 
 
@@ -220,6 +224,11 @@ def main(argv=None) -> int:
                          "their prompts (the student's own rollouts), e.g. single_foot_balance=4")
     ap.add_argument("--distill-boost-scope", choices=["both", "rollouts"], default="both",
                     help="where --distill-boost acts: teacher pairs and student rollouts, or the rollouts only")
+    ap.add_argument("--unguided-teacher", action="store_true",
+                    help="reflow: teacher pairs from the CFG flow without the physics guidance term (the student "
+                         "meets the physics cost through --student-cost only; the guided variant keeps its guidance)")
+    ap.add_argument("--student-member", type=int, default=0,
+                    help="reflow from an ensemble teacher (ensemble.py): the member the student starts from")
     ap.add_argument("--student-init", choices=["flow", "resumed"], default="flow",
                     help="reflow: start the student from the flow's weights (default), or with --resume from the "
                          "resumed checkpoint's student (longer distillation)")
@@ -281,6 +290,10 @@ def main(argv=None) -> int:
     log = lambda m: print(f"[{time.time() - t_start:6.0f} s] {m}", flush=True)
 
     ck = torch.load(args.resume, map_location="cpu", weights_only=True) if args.resume else None
+    if (args.continue_flow or args.fresh_flow) and ck is not None and ck["config"].get("flow_members", 1) > 1:
+        print("error: --continue-flow / --fresh-flow need a single-flow checkpoint (an ensemble's members are "
+              "trained one by one, then assembled: python -m examples.safeflow.ensemble)", file=sys.stderr)
+        raise SystemExit(2)
     if ck is not None and not args.mirror and ck.get("recipe", {}).get("mirror", False):
         args.mirror = True  # the resumed VAE, flow and prompt bank were trained on the mirrored data
     kin = G1Kinematics()
@@ -536,7 +549,7 @@ def main(argv=None) -> int:
     if cached is not None:
         z0, z1, cond, pair_action = cached
     else:
-        z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log)
+        z0, z1 = teacher_pairs(model, cost, cond, gcfg, log=log, guided=not args.unguided_teacher)
         if args.screen_pairs:
             keep = screen_pairs(model, cond, z1, KinematicScreen.for_g1())
             log(f"screened pairs: kept {int(keep.sum())}/{len(keep)} that pass KinematicScreen")
@@ -554,10 +567,12 @@ def main(argv=None) -> int:
         p.requires_grad_(True)
     model.train()
     if args.student_init == "flow" or not args.resume:
-        if len(model.reflow.blocks) == len(model.flow.blocks):
-            model.reflow.load_state_dict(model.flow.state_dict())
+        # an ensemble teacher: the student starts as one of its members (--student-member)
+        start = model.flow.members[args.student_member] if isinstance(model.flow, FlowEnsemble) else model.flow
+        if len(model.reflow.blocks) == len(start.blocks):
+            model.reflow.load_state_dict(start.state_dict())
         else:  # a deeper student: the flow plus identity blocks
-            model.reflow.load_from_shallower(model.flow.state_dict())
+            model.reflow.load_from_shallower(start.state_dict())
     else:
         log("reflow: the resumed checkpoint's student is trained on (warm start)")
     for p in model.vae.parameters():  # the decoded-future loss reads the VAE, it does not train it
@@ -630,7 +645,8 @@ def main(argv=None) -> int:
             rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames,
                                     seed=args.seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum())
             rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
-            rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1 + 1000 * r, log=log)
+            rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1 + 1000 * r, log=log,
+                                     guided=not args.unguided_teacher)
             if args.screen_pairs:
                 keep = screen_pairs(model, rc, rz1, KinematicScreen.for_g1())
                 rz0, rz1, rc = rz0[keep], rz1[keep], {k: v[keep] for k, v in rc.items()}
@@ -646,7 +662,7 @@ def main(argv=None) -> int:
 
     # ---- save ------------------------------------------------------------------------------
     args.out.mkdir(parents=True, exist_ok=True)
-    sd = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    sd = storage_state_dict({k: v.detach().clone().contiguous() for k, v in model.state_dict().items()})
     saved = {"state_dict": sd, "config": model.config, "prompts": win.prompts,
                 "val_clips": list(VAL_CLIPS), "stand_prompts": list(STAND_PROMPTS),
                 "train_seconds": time.time() - t_start,
@@ -660,7 +676,7 @@ def main(argv=None) -> int:
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
-                                                          "rollout_cfg", "reflow_layers")}}
+                                                          "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.flow.text_bank is not None:
         phrasings = read_paraphrases(args.text_keys)
