@@ -11,6 +11,12 @@ its ``reflow`` is the first member's student until it is re-distilled from the e
 The members' parameters are stored in half precision (rounded once, here, so the teacher that
 labels the distillation pairs is exactly the stored one): four fields at full precision would
 take the checkpoint past its 20 MB budget. Their text buffers (prompt bank, keys) stay float32.
+
+Everything else (CFG, the stored physics-guidance weights, the recipe) is the first member's. Members trained
+with ``train.py``'s default guidance carry the paper's cost (smoothness and CoM stability on every segment), under
+which the guided variant drifts on "stand" (0.5 m in 10 s, measured: examples/safeflow/README.md, tenth round);
+the distillation run stores the guidance its teacher actually used (its ``--lam-*``), so judge the guided variant
+on the distilled checkpoint, not on the raw assembly.
 """
 
 from __future__ import annotations
