@@ -117,3 +117,15 @@ def test_keys_reach_every_member_and_the_stored_half_precision_round_trips():
     for k, v in keyed["state_dict"].items():
         assert again[k].dtype == v.dtype, k
         torch.testing.assert_close(again[k], v, rtol=0, atol=0)
+
+
+def test_train_refuses_to_retrain_an_ensemble_or_start_from_a_member_it_lacks(tmp_path, capsys):
+    from examples.safeflow import train
+
+    path = tmp_path / "ens.pt"
+    torch.save(assemble(_members(2)), path)
+    for extra, message in ((["--fresh-flow"], "single-flow checkpoint"), (["--continue-flow"], "single-flow checkpoint"),
+                           (["--student-member", "2"], "has 2 member")):
+        with pytest.raises(SystemExit) as exc:
+            train.main(["--resume", str(path), "--out", str(tmp_path / "out"), *extra])
+        assert exc.value.code == 2 and message in capsys.readouterr().err

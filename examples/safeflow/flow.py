@@ -155,8 +155,8 @@ class FlowEnsemble(nn.Module):
     """The mean velocity of independently trained fields on one VAE latent (a deep ensemble).
 
     Measured (examples/safeflow/README.md, tenth round): four flows that differ only in their
-    training seed each show a different subset of the actions (dev fidelity 49-63 %); the mean of
-    their velocities shows more than any of them. The members share the prompt bank, its keys
+    training seed each show a different subset of the actions (dev fidelity 42-57 %, rules v3); the
+    mean of their velocities shows more than any of them (60.5 %). The members share the prompt bank, its keys
     and the text centring (checked when the ensemble is assembled, ``ensemble.py``), so the text
     buffers and the retrieval are read from the first member.
     """

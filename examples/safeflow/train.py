@@ -21,9 +21,9 @@ import torch
 
 from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
                    prompt_actions, prompt_bank, read_paraphrases, stand_pose, window_actions, with_mirrored)
+from .ensemble import storage_state_dict
 from .features import decode, euler_zyx_to_matrix
 from .fk import G1Kinematics
-from .ensemble import storage_state_dict
 from .flow import FlowEnsemble
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
@@ -293,6 +293,11 @@ def main(argv=None) -> int:
     if (args.continue_flow or args.fresh_flow) and ck is not None and ck["config"].get("flow_members", 1) > 1:
         print("error: --continue-flow / --fresh-flow need a single-flow checkpoint (an ensemble's members are "
               "trained one by one, then assembled: python -m examples.safeflow.ensemble)", file=sys.stderr)
+        raise SystemExit(2)
+    members = ck["config"].get("flow_members", 1) if ck is not None else 1
+    if args.student_member and not 0 <= args.student_member < members:
+        print(f"error: --student-member {args.student_member}: the teacher has {members} member(s)"
+              + ("" if members > 1 else " (not an ensemble: see python -m examples.safeflow.ensemble)"), file=sys.stderr)
         raise SystemExit(2)
     if ck is not None and not args.mirror and ck.get("recipe", {}).get("mirror", False):
         args.mirror = True  # the resumed VAE, flow and prompt bank were trained on the mirrored data
