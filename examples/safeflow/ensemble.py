@@ -29,13 +29,19 @@ import torch
 
 from flowguard.errors import CalibrationFileError
 
-__all__ = ["assemble", "storage_state_dict", "SHARED_PREFIXES"]
+__all__ = ["assemble", "field_prefixes", "storage_state_dict", "SHARED_PREFIXES"]
 
 # what every member must share bit for bit: the latent space, its normalisation, the standing
 # pose and the flow's text pathway (the ensemble reads the prompt through the first member)
 SHARED_PREFIXES = ("vae.", "feat_mean", "feat_std", "z_mean", "z_std", "stand_pose",
                    "flow.text_mean", "flow.text_bank", "flow.key_bank", "flow.key_value")
 _MEMBER = "flow.members."
+
+
+def field_prefixes(config: dict) -> list[str]:
+    """The state-dict prefixes of a checkpoint's teacher field(s): ``flow``, or one per member."""
+    members = int(config.get("flow_members", 1))
+    return ["flow"] if members == 1 else [f"{_MEMBER}{i}" for i in range(members)]
 
 
 def _digest(t: torch.Tensor) -> str:

@@ -156,9 +156,9 @@ class FlowEnsemble(nn.Module):
 
     Measured (examples/safeflow/README.md, tenth round): four flows that differ only in their
     training seed each show a different subset of the actions (dev fidelity 42-57 %, rules v3); the
-    mean of their velocities shows more than any of them (60.5 %). The members share the prompt bank, its keys
-    and the text centring (checked when the ensemble is assembled, ``ensemble.py``), so the text
-    buffers and the retrieval are read from the first member.
+    mean of their velocities shows more than any of them (60.5 %). Each member reads the prompt
+    through its own copy of the prompt bank, its keys and the text centring, identical in all of
+    them (checked when the ensemble is assembled, ``ensemble.py``).
     """
 
     def __init__(self, members: list[VelocityField]):
@@ -172,40 +172,6 @@ class FlowEnsemble(nn.Module):
         for m in self.members[1:]:
             v = v + m(z, u, hist, text, text_mask, hist_mask)
         return v / len(self.members)
-
-    # the shared text pathway, read from the first member
-    @property
-    def adaln(self) -> bool:
-        return self.members[0].adaln
-
-    @property
-    def text_bank(self):
-        return self.members[0].text_bank
-
-    @property
-    def key_bank(self):
-        return self.members[0].key_bank
-
-    @property
-    def key_value(self):
-        return self.members[0].key_value
-
-    @property
-    def text_mean(self):
-        return self.members[0].text_mean
-
-    @property
-    def text_tau(self) -> float:
-        return self.members[0].text_tau
-
-    def key_rows(self) -> torch.Tensor:
-        return self.members[0].key_rows()
-
-    def retrieval_weights(self, text: torch.Tensor) -> torch.Tensor:
-        return self.members[0].retrieval_weights(text)
-
-    def retrieve(self, text: torch.Tensor) -> torch.Tensor:
-        return self.members[0].retrieve(text)
 
 
 def cfg_scale(u, start: torch.Tensor, end: torch.Tensor):

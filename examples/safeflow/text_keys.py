@@ -24,6 +24,7 @@ import torch
 from flowguard.errors import CalibrationFileError, InputValidationError
 
 from .data import PromptBank, default_motions_dir, load_clips, prompt_bank, read_paraphrases, with_mirrored
+from .ensemble import field_prefixes
 
 HERE = Path(__file__).resolve().parent
 KEYS = HERE / "text_keys.tsv"
@@ -54,9 +55,7 @@ def with_keys(ck: dict, keys: np.ndarray, values: np.ndarray) -> dict:
     if not ck["config"].get("text_bank"):
         raise InputValidationError("the checkpoint has no prompt bank (trained with --text-tau 0)")
     sd = {k: v for k, v in ck["state_dict"].items() if not k.endswith(("key_bank", "key_value"))}
-    members = int(ck["config"].get("flow_members", 1))
-    nets = ["reflow"] + (["flow"] if members == 1 else [f"flow.members.{i}" for i in range(members)])
-    for net in nets:
+    for net in ["reflow", *field_prefixes(ck["config"])]:
         sd[f"{net}.key_bank"] = torch.from_numpy(np.ascontiguousarray(keys, np.float32))
         sd[f"{net}.key_value"] = torch.from_numpy(np.ascontiguousarray(values, np.int64))
     return {**ck, "state_dict": sd, "config": {**ck["config"], "text_keys": int(len(keys))}}

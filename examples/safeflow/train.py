@@ -290,11 +290,11 @@ def main(argv=None) -> int:
     log = lambda m: print(f"[{time.time() - t_start:6.0f} s] {m}", flush=True)
 
     ck = torch.load(args.resume, map_location="cpu", weights_only=True) if args.resume else None
-    if (args.continue_flow or args.fresh_flow) and ck is not None and ck["config"].get("flow_members", 1) > 1:
+    members = ck["config"].get("flow_members", 1) if ck is not None else 1
+    if (args.continue_flow or args.fresh_flow) and members > 1:
         print("error: --continue-flow / --fresh-flow need a single-flow checkpoint (an ensemble's members are "
               "trained one by one, then assembled: python -m examples.safeflow.ensemble)", file=sys.stderr)
         raise SystemExit(2)
-    members = ck["config"].get("flow_members", 1) if ck is not None else 1
     if args.student_member and not 0 <= args.student_member < members:
         print(f"error: --student-member {args.student_member}: the teacher has {members} member(s)"
               + ("" if members > 1 else " (not an ensemble: see python -m examples.safeflow.ensemble)"), file=sys.stderr)
@@ -683,9 +683,9 @@ def main(argv=None) -> int:
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
                                                           "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
-    if str(args.text_keys) != "none" and model.flow.text_bank is not None:
+    if str(args.text_keys) != "none" and model.reflow.text_bank is not None:  # the bank every field shares
         phrasings = read_paraphrases(args.text_keys)
-        keys, values = key_table(prompt_bank(clips, extra), model.flow.text_bank.numpy(), phrasings,
+        keys, values = key_table(prompt_bank(clips, extra), model.reflow.text_bank.numpy(), phrasings,
                                  _embed([p for ps in phrasings.values() for p in ps]))
         saved = with_keys(saved, keys, values)
         log(f"{len(keys) - len(win.prompts)} retrieval keys from {args.text_keys}")
