@@ -30,6 +30,14 @@ def teacher_pairs(model: SafeFlowModel, cost: PhysicsCost, cond: dict, guidance:
     return z0, z1
 
 
+def repeat_rows(cond: dict, k: int) -> dict:
+    """Every row of ``cond`` (dict of (N, ...) tensors) ``k`` times in a row, (N * k, ...): the same
+    condition labelled by :func:`teacher_pairs` under ``k`` independent noises. ``k = 1``: ``cond``."""
+    if k == 1:
+        return cond
+    return {key: v.repeat_interleave(k, 0) for key, v in cond.items()}
+
+
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
                 feat_weight=None, still_mask=None, still_weight: float = 0.0, cost=None, cost_cond=None,
                 cost_weight: float = 0.0, skate=None, skate_weight: float = 0.0) -> torch.Tensor:

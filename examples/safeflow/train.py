@@ -27,8 +27,8 @@ from .fk import G1Kinematics
 from .flow import FlowEnsemble
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
-from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, rollout_conditions,
-                     screen_pairs, teacher_pairs)
+from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, repeat_rows,
+                     rollout_conditions, screen_pairs, teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts
 from .text_keys import KEYS, PARAPHRASES, key_table, with_keys
 
@@ -105,6 +105,8 @@ def _cache_meta(args, model, gcfg, cond: dict) -> str:
     meta.update(guidance=dataclasses.asdict(gcfg), flow=_digest(model.flow.state_dict()), cond=_digest(cond))
     if args.unguided_teacher:  # only when set, so caches written before the option still match
         meta.update(unguided_teacher=True)
+    if args.pair_noises > 1:
+        meta.update(pair_noises=args.pair_noises)
     return json.dumps(meta, sort_keys=True, default=list)
 
 
@@ -227,6 +229,10 @@ def main(argv=None) -> int:
     ap.add_argument("--unguided-teacher", action="store_true",
                     help="reflow: teacher pairs from the CFG flow without the physics guidance term (the student "
                          "meets the physics cost through --student-cost only; the guided variant keeps its guidance)")
+    ap.add_argument("--pair-noises", type=int, default=1,
+                    help="reflow: teacher labels per drawn condition, each under its own noise (the same history "
+                         "and prompt K times: the pairs show the student how the teacher's end point depends on "
+                         "the noise; the label budget --reflow-pairs / --student-rollouts stays the same)")
     ap.add_argument("--student-member", type=int, default=0,
                     help="reflow from an ensemble teacher (ensemble.py): the member the student starts from")
     ap.add_argument("--student-init", choices=["flow", "resumed"], default="flow",
@@ -258,6 +264,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0):
         print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost and --student-skate >= 0", file=sys.stderr)
+        raise SystemExit(2)
+    if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises or args.student_rollouts % args.pair_noises:
+        print("error: --pair-noises must be >= 1 and divide --reflow-pairs and --student-rollouts", file=sys.stderr)
         raise SystemExit(2)
     if not args.vae_foot_weight >= 0:
         print("error: --vae-foot-weight must be >= 0", file=sys.stderr)
@@ -526,16 +535,19 @@ def main(argv=None) -> int:
     skate = FootSkate(kin) if args.student_skate > 0 else None
     if factors and args.distill_boost_scope == "both":  # the actions the student loses (diagnose_fidelity.py)
         w_rf = w_tr * torch.from_numpy(boost(window_actions(win, clips)[tr], factors))
-        idx = torch.multinomial(w_rf, args.reflow_pairs, replacement=True)
+        idx = torch.multinomial(w_rf, args.reflow_pairs // args.pair_noises, replacement=True)
         log(f"distillation boost {factors}")
     else:
-        idx = draw(args.reflow_pairs)
+        idx = draw(args.reflow_pairs // args.pair_noises)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
     cond = {
         "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
         "cfg": torch.tensor([list(args.cfg)]).expand(len(idx), 2),
         "hist_q": hq, "hist_root": hr, "hist_rpy": hrpy,
     }
+    if args.pair_noises > 1:  # each drawn condition (history and phrasing) labelled under K noises
+        cond, idx = repeat_rows(cond, args.pair_noises), idx.repeat_interleave(args.pair_noises)
+        log(f"{len(idx) // args.pair_noises} teacher conditions x {args.pair_noises} noises")
     for p in model.parameters():
         p.requires_grad_(False)
     if args.rollout_pairs > 0:
@@ -647,8 +659,9 @@ def main(argv=None) -> int:
                 p.requires_grad_(False)
             model.eval()
             # round 0 keeps the seeds of the single-round recipe, so --dagger-rounds 1 is that recipe
-            rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames,
+            rc = rollout_conditions(model, train_emb, args.student_rollouts // args.pair_noises, frames=args.student_frames,
                                     seed=args.seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum())
+            rc = repeat_rows(rc, args.pair_noises)
             rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
             rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1 + 1000 * r, log=log,
                                      guided=not args.unguided_teacher)
@@ -681,7 +694,8 @@ def main(argv=None) -> int:
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
-                                                          "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher")}}
+                                                          "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher",
+                                                          "pair_noises")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.reflow.text_bank is not None:  # the bank every field shares
         phrasings = read_paraphrases(args.text_keys)
