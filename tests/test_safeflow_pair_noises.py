@@ -50,8 +50,8 @@ def test_the_copies_are_labelled_under_their_own_noise_by_the_teachers_own_map()
 
 
 @pytest.mark.parametrize("extra", [["--pair-noises", "0"], ["--pair-noises", "3"],
-                                   ["--pair-noises", "8", "--reflow-pairs", "64", "--student-rollouts", "12"]])
-def test_train_refuses_a_noise_count_that_does_not_divide_the_label_budget(tmp_path, capsys, extra):
+                                   ["--pair-noises", "8", "--reflow-pairs", "12"]])
+def test_train_refuses_a_noise_count_that_does_not_divide_the_data_labels(tmp_path, capsys, extra):
     from examples.safeflow import train
 
     with pytest.raises(SystemExit) as exc:

@@ -230,9 +230,10 @@ def main(argv=None) -> int:
                     help="reflow: teacher pairs from the CFG flow without the physics guidance term (the student "
                          "meets the physics cost through --student-cost only; the guided variant keeps its guidance)")
     ap.add_argument("--pair-noises", type=int, default=1,
-                    help="reflow: teacher labels per drawn condition, each under its own noise (the same history "
-                         "and prompt K times: the pairs show the student how the teacher's end point depends on "
-                         "the noise; the label budget --reflow-pairs / --student-rollouts stays the same)")
+                    help="reflow: teacher labels per drawn data condition, each under its own noise (the same "
+                         "history and prompt K times: the pairs show the student how the teacher's end point depends "
+                         "on the noise; --reflow-pairs labels in all). The student's own rollout states (DAgger) "
+                         "keep one noise each: their diversity is what they are for")
     ap.add_argument("--student-member", type=int, default=0,
                     help="reflow from an ensemble teacher (ensemble.py): the member the student starts from")
     ap.add_argument("--student-init", choices=["flow", "resumed"], default="flow",
@@ -265,8 +266,8 @@ def main(argv=None) -> int:
     if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0):
         print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost and --student-skate >= 0", file=sys.stderr)
         raise SystemExit(2)
-    if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises or args.student_rollouts % args.pair_noises:
-        print("error: --pair-noises must be >= 1 and divide --reflow-pairs and --student-rollouts", file=sys.stderr)
+    if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
+        print("error: --pair-noises must be >= 1 and divide --reflow-pairs", file=sys.stderr)
         raise SystemExit(2)
     if not args.vae_foot_weight >= 0:
         print("error: --vae-foot-weight must be >= 0", file=sys.stderr)
@@ -659,9 +660,8 @@ def main(argv=None) -> int:
                 p.requires_grad_(False)
             model.eval()
             # round 0 keeps the seeds of the single-round recipe, so --dagger-rounds 1 is that recipe
-            rc = rollout_conditions(model, train_emb, args.student_rollouts // args.pair_noises, frames=args.student_frames,
+            rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames,
                                     seed=args.seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum())
-            rc = repeat_rows(rc, args.pair_noises)
             rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
             rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1 + 1000 * r, log=log,
                                      guided=not args.unguided_teacher)
