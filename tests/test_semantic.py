@@ -462,11 +462,12 @@ def test_the_kept_d2_of_one_embedding_is_the_kernels_and_a_refit_never_reuses_it
     batch = scorer.score(rows)  # several rows: the kernel, nothing kept
     once = [scorer.score(r[None])[0] for r in rows]
     again = [scorer.score(r[None])[0] for r in rows]  # served from what was kept
-    np.testing.assert_array_equal(once, batch)
-    np.testing.assert_array_equal(again, batch)
+    # a one-row product and a batch product may round differently (BLAS picks gemv or gemm by shape)
+    np.testing.assert_allclose(once, batch, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(again, once)  # the kept values are the ones computed, bit for bit
     kept = scorer.score(rows[:1])
     kept[0] = -1.0  # a caller writing into the result cannot change what is kept
-    assert scorer.score(rows[:1])[0] == batch[0]
+    assert scorer.score(rows[:1])[0] == once[0]
     scorer.fit(second)
     fresh = MahalanobisScorer(shrinkage=0.1).fit(second)
-    np.testing.assert_array_equal([scorer.score(r[None])[0] for r in rows], fresh.score(rows))
+    np.testing.assert_array_equal([scorer.score(r[None])[0] for r in rows], [fresh.score(r[None])[0] for r in rows])
