@@ -88,6 +88,8 @@ def history_frames(feat: torch.Tensor) -> tuple:
 
 
 _CACHE_KEYS = ("seed", "reflow_pairs", "cfg", "screen_pairs", "distill_boost", "distill_boost_scope", "rollout_pairs")
+# settings added later: part of the key only when not at their default, so caches written before them still match
+_LATER_CACHE_KEYS = {"unguided_teacher": False, "pair_noises": 1}
 
 
 def _digest(tensors: dict) -> str:
@@ -103,10 +105,7 @@ def _cache_meta(args, model, gcfg, cond: dict) -> str:
     the settings, the guidance and the teacher's weights."""
     meta = {k: getattr(args, k) for k in _CACHE_KEYS}
     meta.update(guidance=dataclasses.asdict(gcfg), flow=_digest(model.flow.state_dict()), cond=_digest(cond))
-    if args.unguided_teacher:  # only when set, so caches written before the option still match
-        meta.update(unguided_teacher=True)
-    if args.pair_noises > 1:
-        meta.update(pair_noises=args.pair_noises)
+    meta.update({k: getattr(args, k) for k, default in _LATER_CACHE_KEYS.items() if getattr(args, k) != default})
     return json.dumps(meta, sort_keys=True, default=list)
 
 
@@ -534,12 +533,13 @@ def main(argv=None) -> int:
                           lam_lim=args.lam_lim, lim_margin=args.lim_margin)
     cost = PhysicsCost(kin, gcfg)
     skate = FootSkate(kin) if args.student_skate > 0 else None
+    n_conditions = args.reflow_pairs // args.pair_noises  # each labelled under --pair-noises noises
     if factors and args.distill_boost_scope == "both":  # the actions the student loses (diagnose_fidelity.py)
         w_rf = w_tr * torch.from_numpy(boost(window_actions(win, clips)[tr], factors))
-        idx = torch.multinomial(w_rf, args.reflow_pairs // args.pair_noises, replacement=True)
+        idx = torch.multinomial(w_rf, n_conditions, replacement=True)
         log(f"distillation boost {factors}")
     else:
-        idx = draw(args.reflow_pairs // args.pair_noises)
+        idx = draw(n_conditions)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
     cond = {
         "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
@@ -548,7 +548,7 @@ def main(argv=None) -> int:
     }
     if args.pair_noises > 1:  # each drawn condition (history and phrasing) labelled under K noises
         cond, idx = repeat_rows(cond, args.pair_noises), idx.repeat_interleave(args.pair_noises)
-        log(f"{len(idx) // args.pair_noises} teacher conditions x {args.pair_noises} noises")
+        log(f"{n_conditions} teacher conditions x {args.pair_noises} noises")
     for p in model.parameters():
         p.requires_grad_(False)
     if args.rollout_pairs > 0:
