@@ -40,7 +40,8 @@ def repeat_rows(cond: dict, k: int) -> dict:
 
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
                 feat_weight=None, still_mask=None, still_weight: float = 0.0, cost=None, cost_cond=None,
-                cost_weight: float = 0.0, skate=None, skate_weight: float = 0.0) -> torch.Tensor:
+                cost_weight: float = 0.0, skate=None, skate_weight: float = 0.0, adversary=None,
+                adv_weight: float = 0.0) -> torch.Tensor:
     """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates.
 
     With ``decoder`` (a SafeFlowModel), the one-step sample z0 + v(z0, 0) is also decoded and its
@@ -61,6 +62,11 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
 
     With ``skate`` (a :class:`guidance.FootSkate`), ``cost_cond`` and ``skate_weight`` > 0, the one-step
     sample also pays its foot skating (mean over the batch): root motion the legs do not carry.
+
+    With ``adversary`` (an :class:`adversarial.Adversary`) and ``adv_weight`` > 0, the rows at u = 0
+    (the one-step samples NFE 1 deploys) also pay the critic's generator loss: their decoded segments
+    against the teacher's decoded segments of the same rows, given history and text (the critic is
+    updated once per call first).
     """
     B = z0.shape[0]
     u = torch.rand(B)
@@ -73,12 +79,18 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     use_cost = cost is not None and cost_weight > 0
     use_still = still_weight > 0 and still_mask is not None and bool(still_mask.any())
     use_skate = skate is not None and skate_weight > 0
-    if decoder is None or not (use_dec or use_cost or use_still or use_skate):
+    one_step = u == 0
+    use_adv = adversary is not None and adv_weight > 0 and int(one_step.sum()) >= 2
+    if decoder is None or not (use_dec or use_cost or use_still or use_skate or use_adv):
         return loss
     fut_hat = decoder.decode_latent(hist, z_hat)  # decoded once for all the terms below
-    if use_dec:
+    if use_dec or use_adv:
         with torch.no_grad():
             target = decoder.decode_latent(hist, z1)
+    if use_adv:
+        m = one_step
+        loss = loss + adv_weight * adversary.student_loss(target[m], fut_hat[m], hist[m], text[m])
+    if use_dec:
         err = (fut_hat - target) ** 2
         loss = loss + dec_weight * (err * (1 if feat_weight is None else feat_weight)).mean()
     if use_cost or use_skate:  # the executed frames, decoded once for both costs

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .adversarial import Adversary, SegmentCritic
 from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
                    prompt_actions, prompt_bank, read_paraphrases, stand_pose, window_actions, with_mirrored)
 from .ensemble import storage_state_dict
@@ -184,6 +185,10 @@ def main(argv=None) -> int:
     ap.add_argument("--student-cost", type=float, default=0.0,
                     help="reflow: weight of the teacher's physics cost on the student's own decoded one-step "
                          "sample (0 = off; the barrier-only cost is zero on safe segments)")
+    ap.add_argument("--student-adv", type=float, default=0.0,
+                    help="reflow: weight of a conditional critic's generator loss on the student's decoded one-step "
+                         "samples against the teacher's (adversarial.py; 0 = off, the pair regression alone)")
+    ap.add_argument("--adv-lr", type=float, default=2e-4, help="reflow: the critic's learning rate (--student-adv)")
     ap.add_argument("--student-skate", type=float, default=0.0,
                     help="reflow: weight of the foot skating (guidance.FootSkate: horizontal sole speed above "
                          "0.1 m/s while on the floor, squared) of the student's own decoded one-step sample (0 = off)")
@@ -262,8 +267,10 @@ def main(argv=None) -> int:
     ap.add_argument("--hard-refresh", type=int, default=250,
                     help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
-    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0):
-        print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost and --student-skate >= 0", file=sys.stderr)
+    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0
+                                      and args.student_adv >= 0 and args.adv_lr > 0):
+        print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost, --student-skate and --student-adv "
+              ">= 0, --adv-lr > 0", file=sys.stderr)
         raise SystemExit(2)
     if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
         print("error: --pair-noises must be >= 1 and divide --reflow-pairs", file=sys.stderr)
@@ -596,6 +603,7 @@ def main(argv=None) -> int:
     for p in model.vae.parameters():  # the decoded-future loss reads the VAE, it does not train it
         p.requires_grad_(False)
     pairs = {"z0": z0, "z1": z1, **cond}
+    adversary = Adversary(SegmentCritic(), args.adv_lr) if args.student_adv > 0 else None
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
     # the prompts the stand windows carry (--still-weight: their embeddings; the student's stand rollouts)
     stand_ids = np.unique(win.prompt_ids[win.stand])
@@ -630,14 +638,21 @@ def main(argv=None) -> int:
                 draws["still"] = torch.cdist(pairs["text"], stand_emb).min(1).values < 1e-5
                 log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
             still = draws["still"][i]
-        decoded = args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0 or args.student_skate > 0
-        return reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
+        decoded = (args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0 or args.student_skate > 0
+                   or adversary is not None)
+        loss = reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
                            u0_frac=args.u0_frac, decoder=model if decoded else None,
                            dec_weight=args.dec_weight, feat_weight=fw, still_mask=still, still_weight=args.still_weight,
                            cost=cost, cost_weight=args.student_cost,
                            skate=skate, skate_weight=args.student_skate,
+                           adversary=adversary, adv_weight=args.student_adv,
                            cost_cond={k: pairs[k][i] for k in ("hist", "hist_q", "hist_root", "hist_rpy")}
                            if args.student_cost > 0 or args.student_skate > 0 else None)
+        if adversary is not None:
+            draws["batches"] = draws.get("batches", 0) + 1
+            if draws["batches"] % 500 == 1:
+                log(f"  critic loss {adversary.last['critic']:.3f}, student adversarial loss {adversary.last['student']:.3f}")
+        return loss
 
     if args.student_rollouts > 0:
         # DAgger-style against exposure bias: after each phase but the last, the guided teacher
@@ -695,7 +710,7 @@ def main(argv=None) -> int:
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
                                                           "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher",
-                                                          "pair_noises")}}
+                                                          "pair_noises", "student_adv", "adv_lr")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.reflow.text_bank is not None:  # the bank every field shares
         phrasings = read_paraphrases(args.text_keys)
