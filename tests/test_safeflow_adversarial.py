@@ -110,3 +110,20 @@ def test_the_critic_judges_the_one_step_rows_against_the_teachers_decoded_segmen
         expected = m.decode_latent(hist[one_step], z1[one_step])
     torch.testing.assert_close(real, expected)
     torch.testing.assert_close(seen_hist, hist[one_step], rtol=0, atol=0)
+
+
+def test_the_spectral_critic_stays_near_1_lipschitz_while_it_trains_and_the_plain_one_does_not():
+    real, hist, text = _segments(128, 1, shift=0.5)
+    fake = _segments(128, 2, shift=-0.5)[0]
+    bound = {}
+    for spectral in (True, False):
+        torch.manual_seed(0)
+        adv = Adversary(SegmentCritic(hidden=64, spectral=spectral), lr=1e-3)
+        for _ in range(200):
+            adv.student_loss(real, fake, hist, text)
+        adv.critic.eval()
+        with torch.no_grad():  # the product of the layers' largest singular values bounds D's Lipschitz constant
+            bound[spectral] = math.prod(float(torch.linalg.matrix_norm(layer.weight, 2))
+                                        for layer in adv.critic.net if isinstance(layer, torch.nn.Linear))
+    assert bound[True] <= 1.25  # power iteration lags the trained weights a little
+    assert bound[False] > 1.5

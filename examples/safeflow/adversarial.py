@@ -25,13 +25,14 @@ class SegmentCritic(nn.Module):
     (B, T_HIST, 56), text embedding (B, 384). Spectrally normalised layers keep D Lipschitz, so its
     gradient to the student stays bounded (the usual GAN stabiliser; no gradient penalty needed)."""
 
-    def __init__(self, text_dim: int = 384, hidden: int = 512):
+    def __init__(self, text_dim: int = 384, hidden: int = 512, spectral: bool = True):
         super().__init__()
         width = (T_FUT + T_HIST) * FEAT_DIM + text_dim
+        norm = spectral_norm if spectral else (lambda layer: layer)  # plain: a stronger, unbounded critic
         self.net = nn.Sequential(
-            spectral_norm(nn.Linear(width, hidden)), nn.LeakyReLU(0.2),
-            spectral_norm(nn.Linear(hidden, hidden)), nn.LeakyReLU(0.2),
-            spectral_norm(nn.Linear(hidden, 1)),
+            norm(nn.Linear(width, hidden)), nn.LeakyReLU(0.2),
+            norm(nn.Linear(hidden, hidden)), nn.LeakyReLU(0.2),
+            norm(nn.Linear(hidden, 1)),
         )
 
     def forward(self, fut: torch.Tensor, hist: torch.Tensor, text: torch.Tensor) -> torch.Tensor:

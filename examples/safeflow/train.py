@@ -189,6 +189,12 @@ def main(argv=None) -> int:
                     help="reflow: weight of a conditional critic's generator loss on the student's decoded one-step "
                          "samples against the teacher's (adversarial.py; 0 = off, the pair regression alone)")
     ap.add_argument("--adv-lr", type=float, default=2e-4, help="reflow: the critic's learning rate (--student-adv)")
+    ap.add_argument("--adv-critic", choices=("spectral", "plain"), default="spectral",
+                    help="reflow: the critic's layers spectrally normalised (1-Lipschitz, stable) or plain (stronger)")
+    ap.add_argument("--student-seed", type=int, default=None,
+                    help="reflow: seed of the distillation alone (batch draws, critic, the student's DAgger rollouts), "
+                         "with the teacher pairs of --seed unchanged: a second training run of one recipe on the same "
+                         "pairs (default: --seed, the shipped recipe)")
     ap.add_argument("--student-skate", type=float, default=0.0,
                     help="reflow: weight of the foot skating (guidance.FootSkate: horizontal sole speed above "
                          "0.1 m/s while on the floor, squared) of the student's own decoded one-step sample (0 = off)")
@@ -603,7 +609,14 @@ def main(argv=None) -> int:
     for p in model.vae.parameters():  # the decoded-future loss reads the VAE, it does not train it
         p.requires_grad_(False)
     pairs = {"z0": z0, "z1": z1, **cond}
-    adversary = Adversary(SegmentCritic(), args.adv_lr) if args.student_adv > 0 else None
+    student_seed = args.seed if args.student_seed is None else args.student_seed
+    if args.student_seed is not None:
+        torch.manual_seed(student_seed)
+    adversary = None
+    if args.student_adv > 0:
+        with torch.random.fork_rng():  # the critic's weights from their own stream: batches as without it
+            torch.manual_seed(student_seed + 7)
+            adversary = Adversary(SegmentCritic(spectral=args.adv_critic == "spectral"), args.adv_lr)
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
     # the prompts the stand windows carry (--still-weight: their embeddings; the student's stand rollouts)
     stand_ids = np.unique(win.prompt_ids[win.stand])
@@ -676,9 +689,9 @@ def main(argv=None) -> int:
             model.eval()
             # round 0 keeps the seeds of the single-round recipe, so --dagger-rounds 1 is that recipe
             rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames,
-                                    seed=args.seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum())
+                                    seed=student_seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum())
             rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
-            rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=args.seed + 1 + 1000 * r, log=log,
+            rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=student_seed + 1 + 1000 * r, log=log,
                                      guided=not args.unguided_teacher)
             if args.screen_pairs:
                 keep = screen_pairs(model, rc, rz1, KinematicScreen.for_g1())
@@ -710,7 +723,7 @@ def main(argv=None) -> int:
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
                                                           "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher",
-                                                          "pair_noises", "student_adv", "adv_lr")}}
+                                                          "pair_noises", "student_adv", "adv_lr", "adv_critic", "student_seed")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.reflow.text_bank is not None:  # the bank every field shares
         phrasings = read_paraphrases(args.text_keys)
