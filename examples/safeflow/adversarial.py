@@ -39,6 +39,11 @@ class SegmentCritic(nn.Module):
         return self.net(torch.cat([fut.flatten(1), hist.flatten(1), text], 1)).squeeze(1)
 
 
+def critic_loss(critic: SegmentCritic, real, fake, hist, text) -> torch.Tensor:
+    """mean(softplus(-D(real))) + mean(softplus(D(fake))): the logistic loss of telling them apart."""
+    return softplus(-critic(real, hist, text)).mean() + softplus(critic(fake, hist, text)).mean()
+
+
 class Adversary:
     """The critic and its optimiser; :meth:`student_loss` first updates the critic once on the
     teacher's segments (real) against the student's (detached), then returns the student's
@@ -50,8 +55,8 @@ class Adversary:
         self.last = {"critic": float("nan"), "student": float("nan")}
 
     def critic_loss(self, real, fake, hist, text) -> torch.Tensor:
-        """mean(softplus(-D(real))) + mean(softplus(D(fake))): the logistic loss of telling them apart."""
-        return softplus(-self.critic(real, hist, text)).mean() + softplus(self.critic(fake, hist, text)).mean()
+        """:func:`critic_loss` of this adversary's critic."""
+        return critic_loss(self.critic, real, fake, hist, text)
 
     def student_loss(self, real, fake, hist, text) -> torch.Tensor:
         self.critic.train()

@@ -13,7 +13,14 @@ from typing import Optional
 import numpy as np
 
 from flowguard.errors import InputValidationError
+from flowguard.eval.tasks import SEED_STRIDE
 from flowguard.protocols import Segment
+
+
+def segment_seed(seed: int, k: int) -> int:
+    """The noise seed of segment ``k`` of a rollout with seed ``seed``: the closed-loop harness's rule
+    (:data:`flowguard.eval.tasks.SEED_STRIDE`), so a streamed rollout and a harness rollout draw the same noises."""
+    return seed * SEED_STRIDE + k
 
 
 def stream(generator, embedding: np.ndarray, frames: int, seed: int = 0,
@@ -30,7 +37,7 @@ def stream(generator, embedding: np.ndarray, frames: int, seed: int = 0,
     parts, n, k = [], 0, 0
     while n < frames:
         t0 = time.perf_counter()
-        seg = generator.sample(history, embedding, seed=seed * 100003 + k)
+        seg = generator.sample(history, embedding, seed=segment_seed(seed, k))
         if latencies is not None:
             latencies.append(time.perf_counter() - t0)
         parts.append(seg)

@@ -32,10 +32,12 @@ def mixed_stream(teacher, student, embedding: np.ndarray, segments: int, seed: i
     """Segment k from ``teacher`` when ``schedule(k) == "T"``, else from ``student``, each under the noise seed
     :func:`rollout.stream` gives it, from the student's ``initial_history()``. With ``shadow``, also the pelvis-height
     change of each executed segment and of the teacher's segment from the same state and noise, (segments, 2) m."""
+    from .rollout import segment_seed
+
     hist, parts, gaps = student.initial_history(), [], []
     for k in range(segments):
         gen = teacher if schedule(k) == "T" else student
-        noise = seed * 100003 + k
+        noise = segment_seed(seed, k)
         seg = gen.sample(hist, embedding, seed=noise)
         if shadow:
             alt = teacher.sample(hist, embedding, seed=noise)
@@ -77,17 +79,21 @@ def pairs(checkpoint: str, cache: str, critic_steps: int = 3000) -> None:
     from sklearn.metrics import roc_auc_score
 
     from . import load_pretrained
+    from .adversarial import SegmentCritic, critic_loss
 
     d = np.load(cache, allow_pickle=False)
     z0, z1 = torch.from_numpy(d["z0"]), torch.from_numpy(d["z1"])
     hist, text, act = torch.from_numpy(d["cond_hist"]), torch.from_numpy(d["cond_text"]), d["pair_action"]
     model = load_pretrained("reflow", checkpoint=checkpoint).model
-    rows = range(0, len(z0), 4096)
+    chunks: dict[str, list] = {"zh": [], "real": [], "fake": []}
     with torch.no_grad():
-        zh = torch.cat([z0[s:s + 4096] + model.reflow(z0[s:s + 4096], torch.zeros(len(z0[s:s + 4096])),
-                                                      hist[s:s + 4096], text[s:s + 4096]) for s in rows])
-        real = torch.cat([model.decode_latent(hist[s:s + 4096], z1[s:s + 4096]) for s in rows])
-        fake = torch.cat([model.decode_latent(hist[s:s + 4096], zh[s:s + 4096]) for s in rows])
+        for s in range(0, len(z0), 4096):
+            rows = slice(s, s + 4096)
+            zh_rows = z0[rows] + model.reflow(z0[rows], torch.zeros(len(z0[rows])), hist[rows], text[rows])
+            chunks["zh"].append(zh_rows)
+            chunks["real"].append(model.decode_latent(hist[rows], z1[rows]))
+            chunks["fake"].append(model.decode_latent(hist[rows], zh_rows))
+    zh, real, fake = (torch.cat(chunks[k]) for k in ("zh", "real", "fake"))
     print(f"one-step latent MSE {float(((zh - z1) ** 2).mean()):.4f} (teacher path {float(((z1 - z0) ** 2).mean()):.4f}); "
           f"spread {float(zh.std(0).mean() / z1.std(0).mean()):.3f}x the teacher's")
     dz_t = ((real[:, -1, 7] - real[:, 0, 7]) * model.feat_std[7]).numpy()
@@ -101,23 +107,17 @@ def pairs(checkpoint: str, cache: str, critic_steps: int = 3000) -> None:
     perm = np.random.default_rng(0).permutation(len(z0))
     tr, te = perm[: int(0.8 * len(perm))], perm[int(0.8 * len(perm)):]
 
-    def features(f, idx):
-        return torch.cat([f[idx].flatten(1), hist[idx].flatten(1), text[idx]], 1)
-
     torch.manual_seed(0)
-    width = features(real, tr[:1]).shape[1]
-    net = torch.nn.Sequential(torch.nn.Linear(width, 512), torch.nn.LeakyReLU(0.2), torch.nn.Linear(512, 512),
-                              torch.nn.LeakyReLU(0.2), torch.nn.Linear(512, 1))
-    opt = torch.optim.Adam(net.parameters(), 1e-3)
-    xr, xf = features(real, tr), features(fake, tr)
+    critic = SegmentCritic(spectral=False)  # the training critic's shape, plain: as strong as it gets
+    opt = torch.optim.Adam(critic.parameters(), 1e-3)
     for _ in range(critic_steps):
-        i = torch.randint(len(tr), (512,))
-        loss = torch.nn.functional.softplus(-net(xr[i])).mean() + torch.nn.functional.softplus(net(xf[i])).mean()
+        i = tr[torch.randint(len(tr), (512,)).numpy()]
+        loss = critic_loss(critic, real[i], fake[i], hist[i], text[i])
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad():
-        sr, sf = net(features(real, te)).squeeze(1).numpy(), net(features(fake, te)).squeeze(1).numpy()
+        sr, sf = critic(real[te], hist[te], text[te]).numpy(), critic(fake[te], hist[te], text[te]).numpy()
     y = np.r_[np.ones(len(te)), np.zeros(len(te))]
     print(f"held-out critic AUC, teacher vs student segments: {roc_auc_score(y, np.r_[sr, sf]):.3f}")
 
