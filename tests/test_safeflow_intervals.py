@@ -57,3 +57,58 @@ def test_two_way_bootstrap_widens_when_the_seed_decides_the_outcome():
     wlo, whi = wilson(int(indep.sum()), indep.size)
     lo, hi = two_way_bootstrap(indep, n=1000)
     assert 0.5 < (hi - lo) / (whi - wlo) < 2.0
+
+
+# --- paired comparison of two fidelity runs ----------------------------------------------------
+
+def _runs(verdicts: dict) -> pd.DataFrame:
+    """A fidelity CSV's columns from {(prompt, seed): signature}."""
+    return pd.DataFrame([{"variant": "reflow", "prompt": p, "seed": s, "action": p.split()[0], "signature": v}
+                         for (p, s), v in verdicts.items()])
+
+
+def test_paired_difference_is_exact_when_every_prompt_moves_alike():
+    from examples.safeflow.intervals import paired_difference
+
+    prompts = ["squat down", "squat low", "kick high", "walk on"]
+    a = _runs({(p, s): 1 for p in prompts for s in range(3)})
+    b = _runs({(p, s): int(s > 0) for p in prompts for s in range(3)})  # each prompt loses its seed 0 in b
+    r = paired_difference(a, b, n=500)
+    assert r["n"] == 12 and r["gained"] == 4 and r["lost"] == 0
+    assert r["diff"] == pytest.approx(1 / 3) and r["a"] == 1.0 and r["b"] == pytest.approx(2 / 3)
+    # every prompt's difference is 1/3, so any resample of prompts has mean 1/3
+    assert r["ci"] == pytest.approx((1 / 3, 1 / 3))
+    assert r["per_action"]["squat"] == pytest.approx((1.0, 2 / 3))
+    same = paired_difference(a, a, n=200)
+    assert same["diff"] == 0 and same["ci"] == (0.0, 0.0) and same["gained"] == same["lost"] == 0
+
+
+def test_paired_difference_resamples_prompts_and_matches_only_shared_rollouts():
+    from examples.safeflow.intervals import paired_difference
+
+    prompts = [f"walk {i}" for i in range(10)]
+    a = _runs({**{(p, s): 1 for p in prompts for s in range(4)}, ("walk extra", 0): 1})  # the extra row is unmatched
+    b = _runs({(p, s): int(p != "walk 0") for p in prompts for s in range(4)})  # one prompt lost on all its seeds
+    r = paired_difference(a, b, n=2000)
+    assert r["n"] == 40 and r["diff"] == pytest.approx(0.1) and r["lost"] == 0 and r["gained"] == 4
+    lo, hi = r["ci"]
+    # a resample leaves the lost prompt out with probability 0.9 ** 10 = 0.35: the lower bound is 0, exactly;
+    # resampling rollouts instead would put it near 0.1 - 1.96 * sqrt(0.09 / 40) = 0.007 > 0
+    assert lo == 0.0 and 0.2 <= hi <= 0.4
+    with pytest.raises(ValueError):
+        paired_difference(a, _runs({("run", 0): 1}))
+
+
+def test_fidelity_eval_paired_prints_the_difference_and_exits_2_on_a_missing_csv(tmp_path, capsys):
+    from examples.safeflow.fidelity_eval import main
+
+    prompts = ["squat down", "kick high"]
+    _runs({(p, s): 1 for p in prompts for s in range(2)}).to_csv(tmp_path / "a.csv", index=False)
+    _runs({(p, s): int(s == 1) for p in prompts for s in range(2)}).to_csv(tmp_path / "b.csv", index=False)
+    assert main(["--paired", str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "A - B +50.0 points" in out and "2 gained, 0 lost" in out
+    assert main(["--paired", str(tmp_path / "a.csv"), str(tmp_path / "none.csv")]) == 2
+    pd.DataFrame({"x": [1]}).to_csv(tmp_path / "c.csv", index=False)
+    assert main(["--paired", str(tmp_path / "a.csv"), str(tmp_path / "c.csv")]) == 2
+    assert main(["--set", "dev"]) == 2  # generating needs --out

@@ -4,10 +4,16 @@
     python -m examples.safeflow.fidelity_eval --set dev --variants reflow --checkpoint /tmp/run/safeflow.pt
     python -m examples.safeflow.fidelity_eval --rescore examples/safeflow/results/fidelity_after.csv --out X.csv
     python -m examples.safeflow.fidelity_eval --set heldout --variants flow reflow --seeds 0 1 2 3 4 --out Y.csv
+    python -m examples.safeflow.fidelity_eval --paired A.csv B.csv [--paired-variants reflow reflow]
 
 ``--rescore CSV [CSV ...]`` generates nothing: it recomputes the signature columns of stored rows (they
 carry every measurement) under the current rules, e.g. earlier v1 results under v2, and summarises the
 CSVs together (e.g. a five-seed flow / reflow run and a one-seed guided run).
+
+``--paired A.csv B.csv`` generates nothing either: it compares two runs on the rollouts they share (same prompt and
+seed; ``--paired-variants`` picks each file's variant, default reflow for both) and prints A - B with the rollouts
+gained and lost and a prompt-bootstrap 95 % interval (:func:`examples.safeflow.intervals.paired_difference`), the
+paired numbers of examples/safeflow/README.md.
 
 ``--seeds`` rolls every prompt out once per seed (rows carry ``seed``): one seed moves a prompt's
 verdict as much as its phrasing does, so the summary gives each share with its Wilson 95 % interval
@@ -183,15 +189,24 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--seeds", type=int, nargs="+", default=None, help="several seeds (overrides --seed)")
     ap.add_argument("--checkpoint", type=Path, default=None)
-    ap.add_argument("--out", type=Path, required=True, help="CSV path (a .md summary is written next to it)")
+    ap.add_argument("--out", type=Path, default=None, help="CSV path (a .md summary is written next to it)")
     ap.add_argument("--rescore", type=Path, nargs="+", default=None, metavar="CSV",
                     help="re-score the rows of earlier CSVs under --rules instead of generating (summarised together)")
+    ap.add_argument("--paired", type=Path, nargs=2, default=None, metavar=("A", "B"),
+                    help="compare two earlier CSVs on their shared rollouts (A - B, prompt bootstrap) instead of generating")
+    ap.add_argument("--paired-variants", nargs=2, default=("reflow", "reflow"), metavar=("VA", "VB"),
+                    choices=["flow", "guided", "reflow"], help="the variant read from A and from B (--paired)")
     ap.add_argument("--guidance", nargs="*", default=(), metavar="FIELD=VALUE",
                     help="override GuidanceConfig fields of the checkpoint's teacher (e.g. lam_stab=0.1)")
     ap.add_argument("--rules", choices=sorted(RULE_SETS), default=DEFAULT_RULES,
                     help="signature rule set of the 'signature' column (v1: hand-set, earlier results; v2: "
                          "re-derived on real 6 s windows, rule_calibration.py; v3: v2 with the pelvis above the floor)")
     args = ap.parse_args(argv)
+    if args.paired is None and args.out is None:
+        print("error: --out is required (except with --paired)", file=sys.stderr)
+        return 2
+    if args.paired is not None:
+        return _print_paired(args.paired, args.paired_variants)
     if args.rescore is not None:
         rows = []
         for path in args.rescore:
@@ -215,6 +230,36 @@ def main(argv=None) -> int:
     table = summarise(rows)
     write_rows(args.out, rows, table)
     print(table)
+    return 0
+
+
+def _print_paired(paths: Sequence[Path], variants: Sequence[str]) -> int:
+    import pandas as pd
+
+    from .intervals import paired_difference
+
+    frames = []
+    for path, variant in zip(paths, variants):
+        if not path.is_file():
+            print(f"error: no CSV {path}", file=sys.stderr)
+            return 2
+        df = pd.read_csv(path)
+        missing = {"variant", "prompt", "seed", "action", "signature"} - set(df.columns)
+        if missing:
+            print(f"error: {path} lacks the columns {sorted(missing)}: not a fidelity_eval CSV", file=sys.stderr)
+            return 2
+        frames.append(df[df["variant"] == variant])
+    try:
+        r = paired_difference(*frames)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    lo, hi = r["ci"]
+    print(f"{r['n']} shared rollouts: A {100 * r['a']:.1f} %, B {100 * r['b']:.1f} %, A - B {100 * r['diff']:+.1f} points "
+          f"[{100 * lo:+.1f}, {100 * hi:+.1f}] (prompt bootstrap 95 %), {r['gained']} gained, {r['lost']} lost")
+    print("| action | A % | B % |\n|---|---|---|")
+    for action, (x, y) in sorted(r["per_action"].items()):
+        print(f"| {action} | {100 * x:.0f} | {100 * y:.0f} |")
     return 0
 
 

@@ -49,6 +49,34 @@ def two_way_bootstrap(grid: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[f
     return float(lo), float(hi)
 
 
+def paired_difference(a: pd.DataFrame, b: pd.DataFrame, n: int = 2000, seed: int = 0) -> dict:
+    """Paired comparison of two fidelity CSVs' verdicts on the same (prompt, seed) rollouts.
+
+    ``a`` and ``b`` hold one row per rollout with ``prompt``, ``seed``, ``action`` and 0/1 ``signature``
+    (``fidelity_eval``'s CSV, one variant each). Returns the matched count ``n``, both shares, their
+    difference ``diff`` (a - b), the ``gained`` / ``lost`` rollouts (shown by a only / by b only), the
+    percentile-bootstrap 95 % interval ``ci`` of the difference resampling *prompts* (a phrasing's
+    seeds move together: they share its text), and the shares ``per_action`` (action -> (a, b)).
+    Rollouts present in only one of the two are left out; none in common raises ValueError.
+    """
+    keys = ["prompt", "seed", "action"]
+    m = a[keys + ["signature"]].merge(b[keys + ["signature"]], on=keys, suffixes=("_a", "_b"))
+    if m.empty:
+        raise ValueError("the two CSVs share no (prompt, seed) rollout")
+    d = m["signature_a"].astype(float).to_numpy() - m["signature_b"].astype(float).to_numpy()
+    prompts = m["prompt"].to_numpy()
+    names = m["prompt"].unique()
+    per_prompt = {p: d[prompts == p] for p in names}
+    rng = np.random.default_rng(seed)
+    means = np.array([np.concatenate([per_prompt[p] for p in rng.choice(names, len(names))]).mean() for _ in range(n)])
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    shares = m.groupby("action")[["signature_a", "signature_b"]].mean()
+    return {"n": len(m), "a": float(m["signature_a"].mean()), "b": float(m["signature_b"].mean()),
+            "diff": float(d.mean()), "gained": int((d > 0).sum()), "lost": int((d < 0).sum()),
+            "ci": (float(lo), float(hi)),
+            "per_action": {str(k): (float(r.signature_a), float(r.signature_b)) for k, r in shares.iterrows()}}
+
+
 def _auc(score: np.ndarray, label: np.ndarray) -> float:
     from sklearn.metrics import roc_auc_score
 
