@@ -112,3 +112,5 @@ def test_fidelity_eval_paired_prints_the_difference_and_exits_2_on_a_missing_csv
     pd.DataFrame({"x": [1]}).to_csv(tmp_path / "c.csv", index=False)
     assert main(["--paired", str(tmp_path / "a.csv"), str(tmp_path / "c.csv")]) == 2
     assert main(["--set", "dev"]) == 2  # generating needs --out
+    (tmp_path / "empty.csv").write_text("")
+    assert main(["--paired", str(tmp_path / "empty.csv"), str(tmp_path / "a.csv")]) == 2

@@ -243,7 +243,11 @@ def _print_paired(paths: Sequence[Path], variants: Sequence[str]) -> int:
         if not path.is_file():
             print(f"error: no CSV {path}", file=sys.stderr)
             return 2
-        df = pd.read_csv(path)
+        try:
+            df = pd.read_csv(path)
+        except (ValueError, pd.errors.ParserError) as e:  # EmptyDataError is a ValueError
+            print(f"error: {path} is not a readable CSV: {e}", file=sys.stderr)
+            return 2
         missing = {"variant", "prompt", "seed", "action", "signature"} - set(df.columns)
         if missing:
             print(f"error: {path} lacks the columns {sorted(missing)}: not a fidelity_eval CSV", file=sys.stderr)
