@@ -41,7 +41,7 @@ def repeat_rows(cond: dict, k: int) -> dict:
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
                 feat_weight=None, still_mask=None, still_weight: float = 0.0, cost=None, cost_cond=None,
                 cost_weight: float = 0.0, skate=None, skate_weight: float = 0.0, adversary=None,
-                adv_weight: float = 0.0) -> torch.Tensor:
+                adv_weight: float = 0.0, matcher=None, dmd_weight: float = 0.0) -> torch.Tensor:
     """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates.
 
     With ``decoder`` (a SafeFlowModel), the one-step sample z0 + v(z0, 0) is also decoded and its
@@ -67,6 +67,10 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     (the one-step samples NFE 1 deploys) also pay the critic's generator loss: their decoded segments
     against the teacher's decoded segments of the same rows, given history and text (the critic is
     updated once per call first).
+
+    With ``matcher`` (a :class:`distribution_matching.DistributionMatcher`) and ``dmd_weight`` > 0, the
+    one-step samples (rows at u = 0) also pay the distribution-matching loss in latent space (the fake
+    field is fitted to them once per call first); no decoder is needed for it.
     """
     B = z0.shape[0]
     u = torch.rand(B)
@@ -81,6 +85,9 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     use_skate = skate is not None and skate_weight > 0
     one_step = u == 0
     use_adv = adversary is not None and adv_weight > 0 and int(one_step.sum()) >= 2
+    if matcher is not None and dmd_weight > 0 and int(one_step.sum()) >= 2:
+        m = one_step
+        loss = loss + dmd_weight * matcher.student_loss(z_hat[m], hist[m], text[m])
     if decoder is None or not (use_dec or use_cost or use_still or use_skate or use_adv):
         return loss
     fut_hat = decoder.decode_latent(hist, z_hat)  # decoded once for all the terms below

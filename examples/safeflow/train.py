@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from .adversarial import Adversary, SegmentCritic
+from .distribution_matching import DistributionMatcher
 from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
                    prompt_actions, prompt_bank, read_paraphrases, stand_pose, window_actions, with_mirrored)
 from .ensemble import storage_state_dict
@@ -191,6 +192,13 @@ def main(argv=None) -> int:
     ap.add_argument("--adv-lr", type=float, default=2e-4, help="reflow: the critic's learning rate (--student-adv)")
     ap.add_argument("--adv-critic", choices=("spectral", "plain"), default="spectral",
                     help="reflow: the critic's layers spectrally normalised (1-Lipschitz, stable) or plain (stronger)")
+    ap.add_argument("--student-dmd", type=float, default=0.0,
+                    help="reflow: weight of the distribution-matching loss on the student's one-step samples: the "
+                         "teacher's predicted end point against a field fitted online to the student's samples "
+                         "(distribution_matching.py, DMD; 0 = off, the pair regression alone)")
+    ap.add_argument("--dmd-lr", type=float, default=1e-4, help="reflow: the fake field's learning rate (--student-dmd)")
+    ap.add_argument("--dmd-fake-steps", type=int, default=1,
+                    help="reflow: fake-field updates per student step (--student-dmd)")
     ap.add_argument("--student-seed", type=int, default=None,
                     help="reflow: seed of the distillation alone (batch draws, critic, the student's DAgger rollouts), "
                          "with the teacher pairs of --seed unchanged: a second training run of one recipe on the same "
@@ -274,9 +282,10 @@ def main(argv=None) -> int:
                     help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
     if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0
-                                      and args.student_adv >= 0 and args.adv_lr > 0):
-        print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost, --student-skate and --student-adv "
-              ">= 0, --adv-lr > 0", file=sys.stderr)
+                                      and args.student_adv >= 0 and args.adv_lr > 0 and args.student_dmd >= 0
+                                      and args.dmd_lr > 0 and args.dmd_fake_steps >= 1):
+        print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost, --student-skate, --student-adv and "
+              "--student-dmd >= 0, --adv-lr and --dmd-lr > 0, --dmd-fake-steps >= 1", file=sys.stderr)
         raise SystemExit(2)
     if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
         print("error: --pair-noises must be >= 1 and divide --reflow-pairs", file=sys.stderr)
@@ -617,6 +626,11 @@ def main(argv=None) -> int:
         with torch.random.fork_rng():  # the critic's weights from their own stream: batches as without it
             torch.manual_seed(student_seed + 7)
             adversary = Adversary(SegmentCritic(spectral=args.adv_critic == "spectral"), args.adv_lr)
+    matcher = None
+    if args.student_dmd > 0:  # the fake field starts as the teacher (DMD2), or the member the student starts from
+        fake_init = model.flow.members[args.student_member] if isinstance(model.flow, FlowEnsemble) else model.flow
+        matcher = DistributionMatcher(model.flow, fake_init, cfg=tuple(args.cfg), lr=args.dmd_lr,
+                                      fake_steps=args.dmd_fake_steps)
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
     # the prompts the stand windows carry (--still-weight: their embeddings; the student's stand rollouts)
     stand_ids = np.unique(win.prompt_ids[win.stand])
@@ -659,12 +673,17 @@ def main(argv=None) -> int:
                            cost=cost, cost_weight=args.student_cost,
                            skate=skate, skate_weight=args.student_skate,
                            adversary=adversary, adv_weight=args.student_adv,
+                           matcher=matcher, dmd_weight=args.student_dmd,
                            cost_cond={k: pairs[k][i] for k in ("hist", "hist_q", "hist_root", "hist_rpy")}
                            if args.student_cost > 0 or args.student_skate > 0 else None)
         if adversary is not None:
             draws["batches"] = draws.get("batches", 0) + 1
             if draws["batches"] % 500 == 1:
                 log(f"  critic loss {adversary.last['critic']:.3f}, student adversarial loss {adversary.last['student']:.3f}")
+        if matcher is not None:
+            draws["dmd_batches"] = draws.get("dmd_batches", 0) + 1
+            if draws["dmd_batches"] % 250 == 1:
+                log(f"  fake-field loss {matcher.last['fake']:.4f}, student distribution-matching loss {matcher.last['student']:.4f}")
         return loss
 
     if args.student_rollouts > 0:
@@ -723,7 +742,8 @@ def main(argv=None) -> int:
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
                                                           "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher",
-                                                          "pair_noises", "student_adv", "adv_lr", "adv_critic", "student_seed")}}
+                                                          "pair_noises", "student_adv", "adv_lr", "adv_critic", "student_seed",
+                                                          "student_dmd", "dmd_lr", "dmd_fake_steps")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.reflow.text_bank is not None:  # the bank every field shares
         phrasings = read_paraphrases(args.text_keys)
