@@ -20,9 +20,9 @@ import numpy as np
 import torch
 
 from .adversarial import Adversary, SegmentCritic
-from .distribution_matching import DistributionMatcher
 from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
                    prompt_actions, prompt_bank, read_paraphrases, stand_pose, window_actions, with_mirrored)
+from .distribution_matching import DistributionMatcher
 from .ensemble import storage_state_dict
 from .features import decode, euler_zyx_to_matrix
 from .fk import G1Kinematics
