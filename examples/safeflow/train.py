@@ -606,9 +606,9 @@ def main(argv=None) -> int:
     for p in model.parameters():
         p.requires_grad_(True)
     model.train()
+    # the teacher's field the student starts from: with an ensemble teacher, one of its members (--student-member)
+    start = model.flow.members[args.student_member] if isinstance(model.flow, FlowEnsemble) else model.flow
     if args.student_init == "flow" or not args.resume:
-        # an ensemble teacher: the student starts as one of its members (--student-member)
-        start = model.flow.members[args.student_member] if isinstance(model.flow, FlowEnsemble) else model.flow
         if len(model.reflow.blocks) == len(start.blocks):
             model.reflow.load_state_dict(start.state_dict())
         else:  # a deeper student: the flow plus identity blocks
@@ -627,9 +627,8 @@ def main(argv=None) -> int:
             torch.manual_seed(student_seed + 7)
             adversary = Adversary(SegmentCritic(spectral=args.adv_critic == "spectral"), args.adv_lr)
     matcher = None
-    if args.student_dmd > 0:  # the fake field starts as the teacher (DMD2), or the member the student starts from
-        fake_init = model.flow.members[args.student_member] if isinstance(model.flow, FlowEnsemble) else model.flow
-        matcher = DistributionMatcher(model.flow, fake_init, cfg=tuple(args.cfg), lr=args.dmd_lr,
+    if args.student_dmd > 0:  # the fake field starts as the teacher (DMD2): the field the student starts from
+        matcher = DistributionMatcher(model.flow, start, cfg=tuple(args.cfg), lr=args.dmd_lr,
                                       fake_steps=args.dmd_fake_steps)
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
     # the prompts the stand windows carry (--still-weight: their embeddings; the student's stand rollouts)
