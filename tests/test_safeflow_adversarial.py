@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from examples.safeflow.adversarial import Adversary, SegmentCritic
-from examples.safeflow.generator import SafeFlowModel
 from examples.safeflow.reflow import reflow_loss
+from safeflow_parts import student_case
 
 
 def _segments(n: int, seed: int, shift: float = 0.0):
@@ -53,19 +53,8 @@ def test_the_student_loss_pulls_fake_segments_towards_the_teachers_and_leaves_no
     assert all(p.requires_grad for p in adv.critic.parameters())  # and the critic still trains
 
 
-def _student_case():
-    torch.manual_seed(3)
-    m = SafeFlowModel(adaln=True, d_model=32, hidden=64)
-    for p in m.parameters():
-        p.data.normal_(0.0, 0.05)
-    g = torch.Generator().manual_seed(5)
-    n = 16
-    return m, torch.randn(n, 64, generator=g), torch.randn(n, 64, generator=g), \
-        torch.randn(n, 2, 56, generator=g), torch.randn(n, 384, generator=g)
-
-
 def test_reflow_loss_adds_exactly_the_weighted_critic_term_on_the_one_step_rows():
-    m, z0, z1, hist, text = _student_case()
+    m, z0, z1, hist, text = student_case()
     torch.manual_seed(7)
     plain = reflow_loss(m.reflow, z0, z1, hist, text, u0_frac=0.5, decoder=m)
     adv = Adversary(SegmentCritic(hidden=32))
@@ -97,7 +86,7 @@ class _Recording(Adversary):
 
 
 def test_the_critic_judges_the_one_step_rows_against_the_teachers_decoded_segments_of_the_same_rows():
-    m, z0, z1, hist, text = _student_case()
+    m, z0, z1, hist, text = student_case()
     torch.manual_seed(7)
     torch.rand(len(z0))  # reflow_loss's times u
     one_step = torch.rand(len(z0)) < 0.5  # reflow_loss's own draw under the same seed

@@ -9,8 +9,8 @@ import torch
 from torch import nn
 
 from examples.safeflow.distribution_matching import DistributionMatcher, end_point
-from examples.safeflow.generator import SafeFlowModel
 from examples.safeflow.reflow import reflow_loss
+from safeflow_parts import student_case
 
 
 class GaussianField(nn.Module):
@@ -93,17 +93,6 @@ def test_the_matcher_refuses_no_fake_updates_or_an_empty_time_range():
         DistributionMatcher(teacher, SmallField(2), u_range=(0.5, 0.5))
 
 
-def _student_case():
-    torch.manual_seed(3)
-    m = SafeFlowModel(adaln=True, d_model=32, hidden=64)
-    for p in m.parameters():
-        p.data.normal_(0.0, 0.05)
-    g = torch.Generator().manual_seed(5)
-    n = 16
-    return m, torch.randn(n, 64, generator=g), torch.randn(n, 64, generator=g), \
-        torch.randn(n, 2, 56, generator=g), torch.randn(n, 384, generator=g)
-
-
 class _Recording(DistributionMatcher):
     def student_loss(self, x, hist, text):
         self.seen = (x.detach().clone(), hist)
@@ -111,7 +100,7 @@ class _Recording(DistributionMatcher):
 
 
 def test_reflow_loss_adds_exactly_the_weighted_matching_term_on_the_one_step_samples():
-    m, z0, z1, hist, text = _student_case()
+    m, z0, z1, hist, text = student_case()
     torch.manual_seed(7)
     plain = reflow_loss(m.reflow, z0, z1, hist, text, u0_frac=0.5)
     matcher = _Recording(m.flow, m.flow, cfg=(3.0, 2.0))

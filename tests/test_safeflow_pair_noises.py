@@ -8,14 +8,11 @@ import torch
 from examples.safeflow.generator import SafeFlowModel, integrate
 from examples.safeflow.guidance import GuidanceConfig
 from examples.safeflow.reflow import repeat_rows, teacher_pairs
+from safeflow_parts import small_model
 
 
 def _teacher() -> SafeFlowModel:
-    torch.manual_seed(3)
-    m = SafeFlowModel(adaln=True, d_model=32, hidden=64)
-    for p in m.parameters():
-        p.data.normal_(0.0, 0.05)  # non-zero gates, so the end point depends on the noise
-    return m.eval()
+    return small_model().eval()  # non-zero gates, so the end point depends on the noise
 
 
 def _conditions(n: int) -> dict:
