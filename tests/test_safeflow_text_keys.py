@@ -10,7 +10,7 @@ from examples.safeflow.data import PromptBank, load_clips, prompt_bank, read_par
 from examples.safeflow.fidelity import HERE, read_prompt_set
 from examples.safeflow.flow import VelocityField
 from examples.safeflow.generator import SafeFlowModel
-from examples.safeflow.text_keys import KEYS, PARAPHRASES, key_table, with_keys
+from examples.safeflow.text_keys import KEYS, PARAPHRASES, keep_unchanged_keys, key_table, with_keys
 from flowguard.errors import InputValidationError
 
 
@@ -79,6 +79,27 @@ def test_keys_attach_to_a_checkpoint_that_then_loads_strictly():
     np.testing.assert_array_equal(loaded.reflow.key_value.numpy(), values)
     with pytest.raises(InputValidationError, match="no prompt bank"):
         with_keys({"config": SafeFlowModel().config, "state_dict": {}}, keys, values)
+
+
+def test_a_resumed_save_keeps_its_fields_keys_bit_for_bit_when_only_re_encoded():
+    bank, emb = _bank()
+    keys, values = key_table(bank, emb, {"crawl": ["crawl ahead"]}, emb[:1])
+    net = VelocityField(adaln=True, text_bank=4, text_keys=len(keys))
+    net.key_bank.copy_(torch.from_numpy(keys))
+    net.key_value.copy_(torch.from_numpy(values))
+    noisy = keys + np.float32(2.5e-7) * np.sign(np.random.default_rng(0).normal(size=keys.shape)).astype(np.float32)
+    assert not np.array_equal(noisy, keys)
+    kept_k, kept_v = keep_unchanged_keys(net, noisy, values)  # the same phrasings, re-embedded
+    assert kept_k.tobytes() == keys.tobytes() and np.array_equal(kept_v, values)
+    moved = keys.copy()
+    moved[-1] = emb[2]  # another phrasing: the new table
+    assert keep_unchanged_keys(net, moved, values)[0] is moved
+    other = values.copy()
+    other[-1] = (values[-1] + 1) % 4
+    assert keep_unchanged_keys(net, noisy, other)[1] is other
+    longer = np.concatenate([keys, keys[:1]])
+    assert keep_unchanged_keys(net, longer, np.r_[values, 0])[0] is longer
+    assert keep_unchanged_keys(VelocityField(adaln=True, text_bank=4), noisy, values)[0] is noisy  # no keys yet
 
 
 def test_the_key_phrasings_are_out_of_the_prompt_sets():

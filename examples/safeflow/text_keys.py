@@ -50,6 +50,22 @@ def key_table(bank: PromptBank, bank_emb: np.ndarray, phrasings: dict, key_emb: 
     return keys, np.r_[np.arange(len(bank_emb)), values].astype(np.int64)
 
 
+def keep_unchanged_keys(net, keys: np.ndarray, values: np.ndarray, atol: float = 1e-5):
+    """(keys, values): ``net``'s own key tables where ``keys`` / ``values`` are the same table re-encoded
+    (equal values, keys within ``atol``: MiniLM's float noise, ~1e-7), else the new ones.
+
+    A ``train.py --resume`` run re-embeds the key phrasings when it saves; keeping the resumed field's
+    tensors bit for bit keeps its teacher's digest, so the next run resumed from it still reads the
+    ``--teacher-cache`` its teacher pairs were written to (instead of relabelling them, ~6 min here)."""
+    old_keys, old_values = getattr(net, "key_bank", None), getattr(net, "key_value", None)
+    if old_keys is None or old_values is None or tuple(old_keys.shape) != keys.shape:
+        return keys, values
+    old_k, old_v = old_keys.detach().cpu().numpy(), old_values.detach().cpu().numpy()
+    if not np.array_equal(old_v, values) or not np.allclose(old_k, keys, rtol=0, atol=atol):
+        return keys, values
+    return old_k, old_v
+
+
 def with_keys(ck: dict, keys: np.ndarray, values: np.ndarray) -> dict:
     """A checkpoint dict whose two velocity fields read prompts through ``keys`` / ``values``."""
     if not ck["config"].get("text_bank"):

@@ -32,7 +32,7 @@ from .guidance import FootSkate, GuidanceConfig, PhysicsCost
 from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, repeat_rows,
                      rollout_conditions, screen_pairs, teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts
-from .text_keys import KEYS, PARAPHRASES, key_table, with_keys
+from .text_keys import KEYS, PARAPHRASES, keep_unchanged_keys, key_table, with_keys
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
 
@@ -748,6 +748,7 @@ def main(argv=None) -> int:
         phrasings = read_paraphrases(args.text_keys)
         keys, values = key_table(prompt_bank(clips, extra), model.reflow.text_bank.numpy(), phrasings,
                                  _embed([p for ps in phrasings.values() for p in ps]))
+        keys, values = keep_unchanged_keys(model.reflow, keys, values)  # a resumed run keeps its teacher's bits
         saved = with_keys(saved, keys, values)
         log(f"{len(keys) - len(win.prompts)} retrieval keys from {args.text_keys}")
     torch.save(saved, args.out / "safeflow.pt")
