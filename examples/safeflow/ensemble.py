@@ -29,7 +29,7 @@ import torch
 
 from flowguard.errors import CalibrationFileError
 
-__all__ = ["assemble", "field_prefixes", "storage_state_dict", "SHARED_PREFIXES"]
+__all__ = ["assemble", "field_prefixes", "prefix_digest", "storage_state_dict", "SHARED_PREFIXES"]
 
 # what every member must share bit for bit: the latent space, its normalisation, the standing
 # pose and the flow's text pathway (the ensemble reads the prompt through the first member)
@@ -44,8 +44,11 @@ def field_prefixes(config: dict) -> list[str]:
     return ["flow"] if members == 1 else [f"{_MEMBER}{i}" for i in range(members)]
 
 
-def _digest(t: torch.Tensor) -> str:
-    return hashlib.sha256(t.detach().cpu().contiguous().numpy().tobytes()).hexdigest()[:16]
+def prefix_digest(sd: dict, prefix: str) -> str:
+    """16 hex digits of sha256 over the float32 values of ``sd``'s tensors under ``prefix``, in key order
+    (which field a checkpoint carries: ``flow.`` for a teacher, ``reflow.`` for a student)."""
+    flat = torch.cat([v.detach().cpu().flatten().float() for k, v in sorted(sd.items()) if k.startswith(prefix)])
+    return hashlib.sha256(flat.contiguous().numpy().tobytes()).hexdigest()[:16]
 
 
 def storage_state_dict(sd: dict) -> dict:
@@ -82,9 +85,8 @@ def assemble(members: list[dict]) -> dict:
                 sd[f"{_MEMBER}{i}.{k[len('flow.'):]}"] = v
     sd = storage_state_dict(sd)
     out = {**first, "state_dict": sd, "config": {**first["config"], "flow_members": len(members)}}
-    out["ensemble"] = [{"flow_digest": _digest(torch.cat([v.flatten().float() for k, v in sorted(ck["state_dict"].items())
-                                                         if k.startswith("flow.")])),
-                        "train_seconds": ck.get("train_seconds")} for ck in members]
+    out["ensemble"] = [{"flow_digest": prefix_digest(ck["state_dict"], "flow."), "train_seconds": ck.get("train_seconds")}
+                       for ck in members]
     return out
 
 

@@ -20,12 +20,13 @@ text buffers are the first member's likewise.
 from __future__ import annotations
 
 import argparse
-import hashlib
 from pathlib import Path
 
 import torch
 
 from flowguard.errors import CalibrationFileError
+
+from .ensemble import prefix_digest
 
 __all__ = ["average_students", "TEXT_BUFFERS"]
 
@@ -33,11 +34,6 @@ __all__ = ["average_students", "TEXT_BUFFERS"]
 TEXT_BUFFERS = ("text_mean", "text_bank", "key_bank", "key_value")
 _STUDENT = "reflow."
 _TEXT_TOLERANCE = 1e-5
-
-
-def _digest(sd: dict) -> str:
-    flat = torch.cat([v.flatten().float() for k, v in sorted(sd.items()) if k.startswith(_STUDENT)])
-    return hashlib.sha256(flat.numpy().tobytes()).hexdigest()[:16]
 
 
 def _check_one_teacher(i: int, ck: dict, first: dict) -> None:
@@ -75,7 +71,7 @@ def average_students(members: list[dict]) -> dict:
         if k.startswith(_STUDENT) and v.is_floating_point() and not k.endswith(TEXT_BUFFERS):
             sd[k] = torch.stack([ck["state_dict"][k].float() for ck in members]).mean(0).to(v.dtype)
     return {**first, "state_dict": sd,
-            "student_soup": [{"student_digest": _digest(ck["state_dict"]), "train_seconds": ck.get("train_seconds")}
+            "student_soup": [{"student_digest": prefix_digest(ck["state_dict"], _STUDENT), "train_seconds": ck.get("train_seconds")}
                              for ck in members]}
 
 
