@@ -5,9 +5,10 @@
 Each member is a ``safeflow.pt`` whose student was distilled from the same VAE and flow, every
 run started from one student (``train.py --resume R --student-init resumed``, continued from one
 another or with another ``--student-seed``). Such runs land a few points apart on the dev
-fidelity (+-3-5 points a run, measured: README, fourteenth round) around one basin; the mean of
-their weights (Wortsman et al. 2022, "Model soups") sits in that basin and keeps its
-variance down, at the cost of one student's size and latency.
+fidelity (+-3-5 points a run) around one basin; the mean of their weights (Wortsman et al. 2022,
+"Model soups") stays in it: measured over eight soups, about 2 points above the members' mean
+fidelity and lower violation rates than theirs (examples/safeflow/README.md, fifteenth round),
+at one student's size and latency.
 
 The result is the first member with ``reflow``'s parameters replaced by the members' mean
 (float32). What must be one teacher is checked: model config, prompt bank, and every tensor
