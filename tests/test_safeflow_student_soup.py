@@ -10,7 +10,6 @@ from examples.safeflow.student_soup import TEXT_BUFFERS, average_students, main
 from flowguard.errors import CalibrationFileError
 
 
-
 def _students(n: int) -> list[dict]:
     """``n`` checkpoints of one small random teacher (with a prompt bank) whose students were moved apart."""
     torch.manual_seed(3)
