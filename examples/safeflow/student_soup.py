@@ -6,7 +6,7 @@ Each member is a ``safeflow.pt`` whose student was distilled from the same VAE a
 run started from one student (``train.py --resume R --student-init resumed``, continued from one
 another or with another ``--student-seed``). Such runs land a few points apart on the dev
 fidelity (+-3-5 points a run) around one basin; the mean of their weights (Wortsman et al. 2022,
-"Model soups") stays in it: measured over eight soups, about 2 points above the members' mean
+"Model soups") stays in it: measured over nine soups, about 2 points above the members' mean
 fidelity and lower violation rates than theirs (examples/safeflow/README.md, fifteenth round),
 at one student's size and latency.
 
