@@ -13,8 +13,8 @@ at one student's size and latency.
 The result is the first member with ``reflow``'s parameters replaced by the members' mean
 (float32). What must be one teacher is checked: model config, prompt bank, and every tensor
 outside the student bit for bit (VAE, statistics, standing pose, the flow's weights), except the
-text buffers (prompt bank, retrieval keys, their mean), which each ``train.py`` save re-encodes
-(differences ~1e-7): those must agree within 1e-5 and are the first member's. The student's own
+text buffers (prompt bank, retrieval keys, their mean), which ``train.py`` saves re-encoded until
+``text_keys.keep_unchanged_keys`` (differences ~1e-7): those must agree within 1e-5 and are the first member's. The student's own
 text buffers are the first member's likewise.
 """
 
@@ -31,7 +31,7 @@ from .ensemble import prefix_digest
 
 __all__ = ["average_students", "TEXT_BUFFERS"]
 
-# re-encoded from the prompt phrasings at every save: equal up to the text encoder's float noise
+# re-encoded from the prompt phrasings by older saves: equal up to the text encoder's float noise
 TEXT_BUFFERS = ("text_mean", "text_bank", "key_bank", "key_value")
 _STUDENT = "reflow."
 _TEXT_TOLERANCE = 1e-5
