@@ -24,12 +24,13 @@ from __future__ import annotations
 import argparse
 import hashlib
 from pathlib import Path
+from typing import Callable
 
 import torch
 
 from flowguard.errors import CalibrationFileError
 
-__all__ = ["assemble", "field_prefixes", "prefix_digest", "storage_state_dict", "SHARED_PREFIXES"]
+__all__ = ["assemble", "check_same_model", "field_prefixes", "members_main", "prefix_digest", "storage_state_dict", "SHARED_PREFIXES"]
 
 # what every member must share bit for bit: the latent space, its normalisation, the standing
 # pose and the flow's text pathway (the ensemble reads the prompt through the first member)
@@ -58,6 +59,14 @@ def storage_state_dict(sd: dict) -> dict:
             for k, v in sd.items()}
 
 
+def check_same_model(i: int, ck: dict, first: dict) -> None:
+    """Raise :class:`CalibrationFileError` unless member ``i`` has member 0's model config and prompt list."""
+    if ck["config"] != first["config"]:
+        raise CalibrationFileError(f"member {i} has another model config: {ck['config']} vs {first['config']}")
+    if list(ck.get("prompts", ())) != list(first.get("prompts", ())):
+        raise CalibrationFileError(f"member {i} was trained on other prompts")
+
+
 def assemble(members: list[dict]) -> dict:
     """A checkpoint dict whose flow is the ensemble of the members' flows.
 
@@ -71,10 +80,7 @@ def assemble(members: list[dict]) -> dict:
     for i, ck in enumerate(members):
         if ck["config"].get("flow_members", 1) != 1:
             raise CalibrationFileError(f"member {i} is already an ensemble")
-        if ck["config"] != first["config"]:
-            raise CalibrationFileError(f"member {i} has another model config: {ck['config']} vs {first['config']}")
-        if list(ck.get("prompts", ())) != list(first.get("prompts", ())):
-            raise CalibrationFileError(f"member {i} was trained on other prompts")
+        check_same_model(i, ck, first)
         for k, v in first["state_dict"].items():
             if k.startswith(SHARED_PREFIXES) and not torch.equal(ck["state_dict"][k], v):
                 raise CalibrationFileError(f"member {i} differs from member 0 in {k}: not trained on the same VAE")
@@ -90,17 +96,28 @@ def assemble(members: list[dict]) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def members_main(argv, description: str, combine: Callable[[list[dict]], dict], what: str) -> int:
+    """The ``--members A.pt B.pt ... --out C.pt`` command of a checkpoint combiner (``combine``): a missing
+    member or a :class:`CalibrationFileError` exits 2 with one line."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--members", type=Path, nargs="+", required=True)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    cks = [torch.load(p, map_location="cpu", weights_only=True) for p in args.members]
-    out = assemble(cks)
+    for p in args.members:
+        if not p.is_file():
+            ap.error(f"no checkpoint at {p}")
+    try:
+        out = combine([torch.load(p, map_location="cpu", weights_only=True) for p in args.members])
+    except CalibrationFileError as exc:
+        ap.error(str(exc))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(out, args.out)
-    print(f"{len(cks)} flows -> {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)")
+    print(f"{len(args.members)} {what} -> {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)")
     return 0
+
+
+def main(argv=None) -> int:
+    return members_main(argv, __doc__.splitlines()[0], assemble, "flows")
 
 
 if __name__ == "__main__":

@@ -20,14 +20,11 @@ text buffers are the first member's likewise.
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
 import torch
 
 from flowguard.errors import CalibrationFileError
 
-from .ensemble import prefix_digest
+from .ensemble import check_same_model, members_main, prefix_digest
 
 __all__ = ["average_students", "TEXT_BUFFERS"]
 
@@ -38,10 +35,7 @@ _TEXT_TOLERANCE = 1e-5
 
 
 def _check_one_teacher(i: int, ck: dict, first: dict) -> None:
-    if ck["config"] != first["config"]:
-        raise CalibrationFileError(f"member {i} has another model config: {ck['config']} vs {first['config']}")
-    if list(ck.get("prompts", ())) != list(first.get("prompts", ())):
-        raise CalibrationFileError(f"member {i} was trained on other prompts")
+    check_same_model(i, ck, first)
     sd, ref = ck["state_dict"], first["state_dict"]
     if set(sd) != set(ref):
         raise CalibrationFileError(f"member {i} has other tensors: {sorted(set(sd) ^ set(ref))[:4]}")
@@ -77,21 +71,7 @@ def average_students(members: list[dict]) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--members", type=Path, nargs="+", required=True)
-    ap.add_argument("--out", type=Path, required=True)
-    args = ap.parse_args(argv)
-    for p in args.members:
-        if not p.is_file():
-            ap.error(f"no checkpoint at {p}")
-    try:
-        out = average_students([torch.load(p, map_location="cpu", weights_only=True) for p in args.members])
-    except CalibrationFileError as exc:
-        ap.error(str(exc))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(out, args.out)
-    print(f"{len(args.members)} students -> {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)")
-    return 0
+    return members_main(argv, __doc__.splitlines()[0], average_students, "students")
 
 
 if __name__ == "__main__":
