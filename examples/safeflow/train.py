@@ -33,6 +33,7 @@ from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_s
                      rollout_conditions, screen_pairs, teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts
 from .text_keys import KEYS, PARAPHRASES, keep_unchanged_keys, key_table, with_keys
+from .vae import vae_loss
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoint"
 
@@ -177,6 +178,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vae-foot-weight", type=float, default=0.0,
                     help="VAE: weight of the soles' position error (cm^2, train.foot_error) between the decoded and "
                          "the true future (0 = off, the shipped VAE)")
+    ap.add_argument("--vae-beta", type=float, default=1e-3,
+                    help="VAE: KL weight against the feature-mean reconstruction error (the paper leaves it open)")
     ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
     ap.add_argument("--student-rollouts", type=int, default=4096,
                     help="teacher conditions from the student's own rollouts, added halfway through reflow")
@@ -290,8 +293,8 @@ def main(argv=None) -> int:
     if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
         print("error: --pair-noises must be >= 1 and divide --reflow-pairs", file=sys.stderr)
         raise SystemExit(2)
-    if not args.vae_foot_weight >= 0:
-        print("error: --vae-foot-weight must be >= 0", file=sys.stderr)
+    if not (args.vae_foot_weight >= 0 and args.vae_beta > 0):
+        print("error: --vae-foot-weight must be >= 0 and --vae-beta > 0", file=sys.stderr)
         raise SystemExit(2)
     if not 0.0 < args.skate_filter <= 1.0:
         print("error: --skate-filter must be in (0, 1]", file=sys.stderr)
@@ -410,7 +413,7 @@ def main(argv=None) -> int:
     vae = model.vae
     opt = torch.optim.AdamW(vae.parameters(), 1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=max(args.vae_steps, 1), pct_start=0.05)
-    beta = 1e-3
+    beta = args.vae_beta
     # root deltas (yaw, x, y) integrate into the path: their errors become drift, so weigh them up
     fw = torch.ones(56)
     fw[4:7] = args.root_weight
@@ -431,12 +434,7 @@ def main(argv=None) -> int:
         idx = draw(args.batch)
         w = fn_tr[idx].clone()
         w[:, :2] = perturb(w[:, :2])
-        mu, lv = vae.encode(w)
-        z = mu + (0.5 * lv).exp() * torch.randn_like(mu)
-        dec = vae.decode(w[:, :2], z)
-        rec = (((dec - w[:, 2:]) ** 2) * fw).mean()
-        kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp())).sum(1).mean()
-        loss = rec + beta * kl
+        loss, rec, kl, dec = vae_loss(vae, w, fw, beta)
         if args.vae_foot_weight > 0:
             loss = loss + args.vae_foot_weight * foot_error(kin, dec * std + mean, w[:, 2:] * std + mean).mean()
         opt.zero_grad()
@@ -734,7 +732,7 @@ def main(argv=None) -> int:
                 "guidance": dataclasses.asdict(gcfg),
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
-                                                          "text_drop", "root_weight", "vae_foot_weight", "student_rollouts", "stand_rollout_share",
+                                                          "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "student_rollouts", "stand_rollout_share",
                                                           "student_frames", "dagger_rounds", "still_weight", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",

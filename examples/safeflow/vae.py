@@ -36,3 +36,21 @@ class MotionVAE(nn.Module):
         """hist (B, 2, 56), z (B, latent_dim) -> (B, 8, 56) normalised future features."""
         out = self.dec(torch.cat([hist.flatten(1), z], -1)).view(-1, T_FUT, FEAT_DIM)
         return out + hist[:, -1:]
+
+
+def vae_loss(vae: MotionVAE, window: torch.Tensor, feature_weight: torch.Tensor, beta: float,
+             noise: torch.Tensor | None = None) -> tuple:
+    """The training objective on normalised (B, 10, 56) windows: the feature-weighted mean squared
+    error of the decoded future plus ``beta`` times the KL to N(0, I), summed over latent dimensions
+    and averaged over the batch. ``noise`` (B, latent_dim) is the reparameterisation draw (fresh if None).
+    Because the reconstruction term is a *mean* over 8 x 56 numbers and the KL a *sum* over the latent,
+    ``beta`` = 1e-3 already weighs the KL like ~0.45 against a summed error: the latent then carries
+    ~16 nats per window (measured) and the decoder leans on its history. Returns (loss, rec, kl, decoded
+    future)."""
+    mu, lv = vae.encode(window)
+    eps = torch.randn_like(mu) if noise is None else noise
+    z = mu + (0.5 * lv).exp() * eps
+    dec = vae.decode(window[:, :T_HIST], z)
+    rec = (((dec - window[:, T_HIST:]) ** 2) * feature_weight).mean()
+    kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp())).sum(1).mean()
+    return rec + beta * kl, rec, kl, dec
