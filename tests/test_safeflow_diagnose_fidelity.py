@@ -203,7 +203,8 @@ def test_still_loss_adds_the_stand_rows_root_motion_only():
                                   ["--student-cost", "-1"], ["--student-cost", "nan"], ["--student-skate", "-1"],
                                   ["--student-skate", "nan"], ["--skate-filter", "0"], ["--skate-filter", "1.5"],
                                   ["--vae-foot-weight", "-1"], ["--vae-foot-weight", "nan"], ["--vae-beta", "0"],
-                                  ["--vae-beta", "-1e-3"], ["--vae-beta", "nan"]])
+                                  ["--vae-beta", "-0.001"], ["--vae-beta", "nan"], ["--vae-rollout-share", "1"],
+                                  ["--vae-rollout-share", "-0.1"], ["--vae-rollout-share", "nan"]])
 def test_dagger_and_still_options_fail_closed(argv, capsys):
     from examples.safeflow.train import main
 

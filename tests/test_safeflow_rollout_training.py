@@ -90,3 +90,42 @@ def test_chains_are_consecutive_primitives_of_one_clip():
     # an unusable (validation) window breaks every chain through it
     usable[5] = False
     assert not np.isin([5 - T_FUT, 5], chain_starts(win, usable, 1)).any()
+
+
+class _PerfectVAE:
+    """A VAE that returns exactly the future it was shown (latent = the future's features)."""
+
+    def encode(self, window):
+        return window[:, T_HIST:].flatten(1), None
+
+    def decode(self, hist, z):
+        return z.view(-1, T_FUT, 56)
+
+
+@needs_motions
+def test_a_perfect_vaes_rollout_windows_are_the_clips_own_windows(kin):
+    """vae_rollout_windows streams the VAE from the true history, rebuilding each history as deployment does; a
+    VAE that returns the true future must therefore land on the clip's own window `depth` primitives later (joint
+    angles, deltas, root features), with FK contacts agreeing with the data's on nearly every foot-frame. A rollout
+    that skipped the re-encoding, used the wrong primitive's future or the wrong depth fails this."""
+    from examples.safeflow.features import INCREMENTAL
+    from examples.safeflow.rollout_training import vae_rollout_windows
+
+    clip = next(c for c in load_clips(MOTIONS, kin) if c.action == "kick")
+    f = encode(clip.joint_pos, clip.root_pos, clip.root_quat,
+               foot_contacts(kin, clip.joint_pos, clip.root_pos, clip.root_quat, FPS))
+    L = T_HIST + T_FUT
+    wins = np.stack([f[s:s + L].copy() for s in range(len(f) - L + 1)])
+    wins[:, 0, INCREMENTAL] = wins[:, 1, INCREMENTAL]
+    fn = torch.from_numpy(wins).float()
+    rows = np.array([0, 5, 40])
+    zero, one = torch.zeros(56), torch.ones(56)
+    no_contacts = np.r_[0:8, 10:56]
+    for depth in (1, 3):
+        got = vae_rollout_windows(_PerfectVAE(), fn, rows, depth, kin, FPS, zero, one).numpy()
+        want = wins[rows + T_FUT * depth]
+        np.testing.assert_allclose(got[:, :, no_contacts], want[:, :, no_contacts], atol=1e-4)
+        assert (got[:, :T_HIST, 8:10] == want[:, :T_HIST, 8:10]).mean() >= 0.9
+        # the history is rebuilt, not copied: the primitive before's future is not the answer at depth 3
+        if depth == 3:
+            assert not np.allclose(got[:, T_HIST:], wins[rows + T_FUT * 2][:, T_HIST:], atol=1e-3)

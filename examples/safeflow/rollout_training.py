@@ -31,7 +31,7 @@ from .features import CONTACT_HEIGHT, CONTACT_SPEED, INCREMENTAL, decode, euler_
 from .fk import G1Kinematics, quat_wxyz_to_matrix
 from .generator import integrate
 
-__all__ = ["chain_starts", "next_history", "RolloutPool"]
+__all__ = ["chain_starts", "next_history", "RolloutPool", "vae_rollout_windows"]
 
 
 def chain_starts(win: Windows, usable: np.ndarray, depth: int) -> np.ndarray:
@@ -126,3 +126,21 @@ class RolloutPool:
             texts.append(self.emb[pick_prompts(self.prompt_ids[last], rng)])
             ds.append(np.full(k, d))
         return torch.cat(wins), torch.cat(texts), np.concatenate(ds)
+
+
+def vae_rollout_windows(vae, fn: torch.Tensor, rows: np.ndarray, depth: int, kin: G1Kinematics, fps: float,
+                        feat_mean: torch.Tensor, feat_std: torch.Tensor) -> torch.Tensor:
+    """The VAE's own rollout windows (k, 10, 56), normalised: for chain starts ``rows`` (:func:`chain_starts`
+    at ``depth``), the VAE streams ``depth`` primitives from the true history as deployed in the autoregressive
+    round trip (latent = posterior mean of (own history, true next 8 frames), history rebuilt by
+    :func:`next_history`), and the window pairs that history with the clip's *true* next future. Trained on
+    them, the VAE learns to return a clip's motion from the slightly-off histories it produces itself (DART
+    rollout-trains its VAE so); computed without gradient, like the flow's rollout pool."""
+    hist = fn[rows, :T_HIST]
+    with torch.no_grad():
+        for j in range(depth):
+            window = torch.cat([hist, fn[rows + T_FUT * j, T_HIST:]], 1)
+            mu, _ = vae.encode(window)
+            fut = vae.decode(hist, mu) * feat_std + feat_mean
+            hist = (next_history(fut, kin, fps) - feat_mean) / feat_std
+    return torch.cat([hist, fn[rows + T_FUT * depth, T_HIST:]], 1)

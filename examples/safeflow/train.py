@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .adversarial import Adversary, SegmentCritic
-from .data import (STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
+from .data import (FPS, STAND_PROMPTS, VAL_CLIPS, base_name, boost, default_motions_dir, load_clips, make_windows,
                    prompt_actions, prompt_bank, read_paraphrases, stand_pose, window_actions, with_mirrored)
 from .distribution_matching import DistributionMatcher
 from .ensemble import storage_state_dict
@@ -31,7 +31,7 @@ from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
 from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, repeat_rows,
                      rollout_conditions, screen_pairs, teacher_pairs)
-from .rollout_training import RolloutPool, chain_starts
+from .rollout_training import RolloutPool, chain_starts, vae_rollout_windows
 from .text_keys import KEYS, PARAPHRASES, keep_unchanged_keys, key_table, with_keys
 from .vae import vae_loss
 
@@ -180,6 +180,8 @@ def main(argv=None) -> int:
                          "the true future (0 = off, the shipped VAE)")
     ap.add_argument("--vae-beta", type=float, default=1e-3,
                     help="VAE: KL weight against the feature-mean reconstruction error (the paper leaves it open)")
+    ap.add_argument("--vae-rollout-share", type=float, default=0.0,
+                    help="VAE: share of each batch, from half-way, made of its own rollout windows (depth 1..--rollout-depth)")
     ap.add_argument("--root-weight", type=float, default=5.0, help="VAE reconstruction weight of the root delta features")
     ap.add_argument("--student-rollouts", type=int, default=4096,
                     help="teacher conditions from the student's own rollouts, added halfway through reflow")
@@ -293,8 +295,8 @@ def main(argv=None) -> int:
     if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
         print("error: --pair-noises must be >= 1 and divide --reflow-pairs", file=sys.stderr)
         raise SystemExit(2)
-    if not (args.vae_foot_weight >= 0 and args.vae_beta > 0):
-        print("error: --vae-foot-weight must be >= 0 and --vae-beta > 0", file=sys.stderr)
+    if not (args.vae_foot_weight >= 0 and args.vae_beta > 0 and 0.0 <= args.vae_rollout_share < 1.0):
+        print("error: --vae-foot-weight must be >= 0, --vae-beta > 0 and --vae-rollout-share in [0, 1)", file=sys.stderr)
         raise SystemExit(2)
     if not 0.0 < args.skate_filter <= 1.0:
         print("error: --skate-filter must be in (0, 1]", file=sys.stderr)
@@ -430,10 +432,17 @@ def main(argv=None) -> int:
         sc = args.hist_noise * torch.rand(B, 1, 1) * (torch.rand(B, 1, 1) < 0.5)
         return hist + sc * torch.randn_like(hist) * noise_scale
 
+    vae_chains = ({d: chain_starts(win, tr, d) for d in range(1, args.rollout_depth + 1)}
+                  if args.vae_rollout_share > 0 else {})
     for step in range(args.vae_steps):
         idx = draw(args.batch)
         w = fn_tr[idx].clone()
         w[:, :2] = perturb(w[:, :2])
+        if vae_chains and step >= args.vae_steps // 2:  # a share of the batch: the VAE's own rollout windows
+            k = int(round(args.vae_rollout_share * args.batch))
+            depth = int(rng.integers(1, args.rollout_depth + 1))
+            rows = rng.choice(vae_chains[depth], size=k)
+            w[:k] = vae_rollout_windows(vae, fn, rows, depth, kin, FPS, mean, std)
         loss, rec, kl, dec = vae_loss(vae, w, fw, beta)
         if args.vae_foot_weight > 0:
             loss = loss + args.vae_foot_weight * foot_error(kin, dec * std + mean, w[:, 2:] * std + mean).mean()
@@ -732,7 +741,7 @@ def main(argv=None) -> int:
                 "guidance": dataclasses.asdict(gcfg),
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
-                                                          "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "student_rollouts", "stand_rollout_share",
+                                                          "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
                                                           "student_frames", "dagger_rounds", "still_weight", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
