@@ -44,9 +44,9 @@ def vae_loss(vae: MotionVAE, window: torch.Tensor, feature_weight: torch.Tensor,
     error of the decoded future plus ``beta`` times the KL to N(0, I), summed over latent dimensions
     and averaged over the batch. ``noise`` (B, latent_dim) is the reparameterisation draw (fresh if None).
     Because the reconstruction term is a *mean* over 8 x 56 numbers and the KL a *sum* over the latent,
-    ``beta`` = 1e-3 already weighs the KL like ~0.45 against a summed error: the latent then carries
-    ~16 nats per window (measured) and the decoder leans on its history. Returns (loss, rec, kl, decoded
-    future)."""
+    ``beta`` = 1e-3 (the shipped VAE) weighs the KL like ~0.45 against a summed error: its latent ends
+    with ~14 nats per window and its deployed round trip loses lifted feet (examples/safeflow/README.md,
+    sixteenth round). Returns (loss, rec, kl, decoded future)."""
     mu, lv = vae.encode(window)
     eps = torch.randn_like(mu) if noise is None else noise
     z = mu + (0.5 * lv).exp() * eps
