@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import pytest
 import torch
 
 from examples.safeflow.generator import SafeFlowModel
@@ -23,3 +26,21 @@ def student_case(n: int = 16):
     g = torch.Generator().manual_seed(5)
     return m, torch.randn(n, 64, generator=g), torch.randn(n, 64, generator=g), \
         torch.randn(n, 2, 56, generator=g), torch.randn(n, 384, generator=g)
+
+
+def members_command_refuses_then_writes(main, good: dict, other: dict, tmp_path: Path, capsys) -> Path:
+    """Drive a ``--members ... --out`` command (``ensemble.members_main``): a missing member and a member with
+    another prompt list each exit 2 with the reason on stderr and write nothing; the two good members then
+    exit 0. Returns the written checkpoint's path."""
+    pa, pb = tmp_path / "a.pt", tmp_path / "b.pt"
+    torch.save(good, pa)
+    torch.save({**other, "prompts": ["crawl"]}, pb)
+    out = tmp_path / "out" / "safeflow.pt"
+    for members, message in (([pa, tmp_path / "missing.pt"], "no checkpoint"), ([pa, pb], "other prompts")):
+        with pytest.raises(SystemExit) as exc:
+            main(["--members", *map(str, members), "--out", str(out)])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()
+    torch.save(other, pb)
+    assert main(["--members", str(pa), str(pb), "--out", str(out)]) == 0
+    return out

@@ -10,6 +10,7 @@ from examples.safeflow.ensemble import assemble, storage_state_dict
 from examples.safeflow.flow import FlowEnsemble, VelocityField, guided_cfg_velocity
 from examples.safeflow.generator import SafeFlowModel
 from examples.safeflow.text_keys import with_keys
+from safeflow_parts import members_command_refuses_then_writes
 from flowguard.errors import CalibrationFileError
 
 
@@ -134,16 +135,5 @@ def test_train_refuses_to_retrain_an_ensemble_or_start_from_a_member_it_lacks(tm
 def test_the_ensemble_command_exits_2_with_one_line_on_a_missing_or_foreign_member(tmp_path, capsys):
     from examples.safeflow.ensemble import main
 
-    a, b = _members(2)
-    pa, pb = tmp_path / "a.pt", tmp_path / "b.pt"
-    torch.save(a, pa)
-    torch.save({**b, "prompts": ["walk"]}, pb)
-    out = tmp_path / "ens" / "safeflow.pt"
-    for members, message in (([pa, tmp_path / "missing.pt"], "no checkpoint"), ([pa, pb], "other prompts")):
-        with pytest.raises(SystemExit) as exc:
-            main(["--members", *map(str, members), "--out", str(out)])
-        assert exc.value.code == 2 and message in capsys.readouterr().err
-    assert not out.exists()
-    torch.save(b, pb)
-    assert main(["--members", str(pa), str(pb), "--out", str(out)]) == 0
+    out = members_command_refuses_then_writes(main, *_members(2), tmp_path, capsys)
     assert torch.load(out, map_location="cpu", weights_only=True)["config"]["flow_members"] == 2

@@ -8,6 +8,7 @@ import torch
 from examples.safeflow.generator import SafeFlowModel
 from examples.safeflow.student_soup import TEXT_BUFFERS, average_students, main
 from flowguard.errors import CalibrationFileError
+from safeflow_parts import members_command_refuses_then_writes
 
 
 def _students(n: int) -> list[dict]:
@@ -83,16 +84,6 @@ def test_students_of_another_teacher_or_prompt_reading_are_refused():
 
 def test_the_command_writes_a_loadable_soup_and_exits_2_on_bad_members(tmp_path, capsys):
     a, b = _students(2)
-    pa, pb = tmp_path / "a.pt", tmp_path / "b.pt"
-    torch.save(a, pa)
-    torch.save({**b, "prompts": ["crawl"]}, pb)
-    out = tmp_path / "soup" / "safeflow.pt"
-    for members, message in (([pa, tmp_path / "missing.pt"], "no checkpoint"), ([pa, pb], "other prompts")):
-        with pytest.raises(SystemExit) as exc:
-            main(["--members", *map(str, members), "--out", str(out)])
-        assert exc.value.code == 2 and message in capsys.readouterr().err
-    assert not out.exists()
-    torch.save(b, pb)
-    assert main(["--members", str(pa), str(pb), "--out", str(out)]) == 0
+    out = members_command_refuses_then_writes(main, a, b, tmp_path, capsys)
     ck = torch.load(out, map_location="cpu", weights_only=True)
     SafeFlowModel(**ck["config"]).load_state_dict(ck["state_dict"])
