@@ -432,16 +432,17 @@ def main(argv=None) -> int:
         sc = args.hist_noise * torch.rand(B, 1, 1) * (torch.rand(B, 1, 1) < 0.5)
         return hist + sc * torch.randn_like(hist) * noise_scale
 
-    vae_chains = ({d: chain_starts(win, tr, d) for d in range(1, args.rollout_depth + 1)}
-                  if args.vae_rollout_share > 0 else {})
+    # chains of consecutive real primitives among the training windows: the VAE's and the flow's rollout training
+    train_chains = ({d: chain_starts(win, tr, d) for d in range(1, args.rollout_depth + 1)}
+                    if args.vae_rollout_share > 0 or (args.rollout_share > 0 and args.flow_steps > 0) else {})
     for step in range(args.vae_steps):
         idx = draw(args.batch)
         w = fn_tr[idx].clone()
         w[:, :2] = perturb(w[:, :2])
-        if vae_chains and step >= args.vae_steps // 2:  # a share of the batch: the VAE's own rollout windows
+        if args.vae_rollout_share > 0 and step >= args.vae_steps // 2:  # a share of the batch: its own rollouts
             k = int(round(args.vae_rollout_share * args.batch))
             depth = int(rng.integers(1, args.rollout_depth + 1))
-            rows = rng.choice(vae_chains[depth], size=k)
+            rows = rng.choice(train_chains[depth], size=k)
             w[:k] = vae_rollout_windows(vae, fn, rows, depth, kin, FPS, mean, std)
         loss, rec, kl, dec = vae_loss(vae, w, fw, beta)
         if args.vae_foot_weight > 0:
@@ -530,11 +531,9 @@ def main(argv=None) -> int:
     rollout_state = {"step": 0, "pool": None}
     pool = None
     if args.rollout_share > 0 and args.flow_steps > 0:
-        usable = tr.copy()
-        starts = {d: chain_starts(win, usable, d) for d in range(1, args.rollout_depth + 1)}
-        pool = RolloutPool(model, kin, fn, win.prompt_ids, emb, starts, win.weight, fps=50.0,
+        pool = RolloutPool(model, kin, fn, win.prompt_ids, emb, train_chains, win.weight, fps=50.0,
                             cfg=tuple(args.rollout_cfg or args.cfg))
-        log("rollout chains: " + ", ".join(f"depth {d}: {len(v)}" for d, v in starts.items()))
+        log("rollout chains: " + ", ".join(f"depth {d}: {len(v)}" for d, v in train_chains.items()))
 
     def rollout_rows() -> int:
         """Rows of this batch taken from the rollout pool: 0 in the first half, then ramped to the share."""
