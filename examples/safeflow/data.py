@@ -18,6 +18,9 @@ FPS = 50.0
 T_HIST, T_FUT = 2, 8
 STAND_PROMPTS = ("stand", "stand still", "stand up straight")
 SOLE_BELOW_ANKLE = 0.035  # m: ankle-roll origin above the floor when the foot is flat
+# the prompt clock (train.py --clock): frames since the prompted action began, read up to 3 s; later
+# frames all read as "3 s in", where most one-shot clips (kicks, steps, jumps, squats) have ended
+CLOCK_CAP = 150
 VAL_CLIPS = (  # one clip per action with >= 3 clips
     "asap_jump_degree_level3", "asap_jump_forward_level3", "asap_kick_level2",
     "asap_side_jump_level2", "asap_single_foot_balance_level2", "asap_squat_level2",
@@ -198,6 +201,13 @@ class Windows:
     onset: Optional[np.ndarray] = None
     weight: Optional[np.ndarray] = None
     synthetic_onset: Optional[np.ndarray] = None
+    clock: Optional[np.ndarray] = None
+
+
+def action_start(clip: Clip) -> int:
+    """The clip's first moving frame (after its quiet lead-in); 0 when it never moves."""
+    moving = np.flatnonzero(~_edge_runs(quiet_frames(clip)))
+    return int(moving[0]) if len(moving) else 0
 
 
 @dataclass(frozen=True)
@@ -346,11 +356,13 @@ def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude
     :func:`onset_trajectory` (lead 3, blend 10-25 frames = 0.2-0.5 s) whose history lies in the
     standing lead or the blend. They teach what the data barely shows (276 real windows): *start*
     the prompted action from a standing history, the text alone deciding. Returns (feat (N, 10, 56),
-    clip index (N,)); clips named in ``exclude`` (validation) are skipped."""
+    clip index (N,), clock (N,)); clips named in ``exclude`` (validation) are skipped. The clock of a
+    window is the clip time of its first future frame counted from the clip's action start
+    (:func:`action_start`): the standing lead takes the place of the frames before ``k``."""
     from .features import INCREMENTAL, encode, foot_contacts
 
     L = T_HIST + T_FUT
-    feats, cids = [], []
+    feats, cids, clocks = [], [], []
     lead = 3
     for ci, c in enumerate(clips):
         if base_name(c.name) in exclude or len(c.joint_pos) < 60:
@@ -372,7 +384,8 @@ def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude
                 w[0, INCREMENTAL] = w[1, INCREMENTAL]
                 feats.append(w)
                 cids.append(ci)
-    return np.stack(feats).astype(np.float32), np.array(cids)
+                clocks.append(max(0, int(k) - int(moving[0]) + s + T_HIST - lead))
+    return np.stack(feats).astype(np.float32), np.array(cids), np.array(clocks, float)
 
 
 def sampling_weights(actions: np.ndarray, onset: np.ndarray, stand_share: float = 0.2,
@@ -462,19 +475,23 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
     (:func:`_blend_stand_windows`, clip id -1), and ``onset_per_clip`` synthetic onsets per clip
     (:func:`onset_windows`, with the clip's id and prompts, ``onset_share`` of each action's
     draws). ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action
-    (sides swapped on mirrored clips)."""
+    (sides swapped on mirrored clips). ``clock`` (N,): frames from the clip's action start
+    (:func:`action_start`) to the window's first future frame, >= 0; stand windows carry a random
+    clock in [0, ``CLOCK_CAP``] ("stand" is the same whenever it is asked for)."""
     from .features import INCREMENTAL, encode, foot_contacts
 
     bank = prompt_bank(clips, extra_prompts)
     prompts, stand_ids = bank.prompts, bank.stand_ids
-    feats, pids, cids, stands, onsets, actions = [], [], [], [], [], []
+    feats, pids, cids, stands, onsets, actions, clocks = [], [], [], [], [], [], []
     L = T_HIST + T_FUT
     for ci, c in enumerate(clips):
         con = foot_contacts(kin, c.joint_pos, c.root_pos, c.root_quat, FPS)
         f = encode(c.joint_pos, c.root_pos, c.root_quat, con)
         quiet = _edge_runs(quiet_frames(c))
         ids = bank.clip_ids[ci]
+        start = action_start(c)
         for s in range(0, len(f) - L + 1, stride):
+            clocks.append(max(0, s + T_HIST - start))
             w = f[s:s + L].copy()
             w[0, INCREMENTAL] = w[1, INCREMENTAL]  # what inference sees for the first history frame
             st = bool(quiet[s:s + L].all())
@@ -492,10 +509,11 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
         for ci, st, p in zip(cids, stands, pids):
             if not st:
                 per_clip.setdefault(ci, p)
-        of, oc = onset_windows(clips, stand_pose(clips), kin, onset_per_clip, np.random.default_rng(seed + 7),
-                               exclude=VAL_CLIPS)
+        of, oc, ock = onset_windows(clips, stand_pose(clips), kin, onset_per_clip, np.random.default_rng(seed + 7),
+                                    exclude=VAL_CLIPS)
         keep = np.array([c in per_clip for c in oc], bool)
         of, oc = of[keep], oc[keep]
+        clocks += list(ock[keep])
         feat = np.concatenate([feat, of])
         pids += [per_clip[c] for c in oc]
         cids += list(oc)
@@ -512,12 +530,17 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
         onsets += [False] * len(extra)
         actions += ["stand"] * len(extra)
         syn_onset += [False] * len(extra)
+        clocks += [0] * len(extra)
     K = max(len(p) for p in pids)
     pid = np.full((len(pids), K), -1, np.int64)
     for i, p in enumerate(pids):
         pid[i, :len(p)] = p
     onset = np.array(onsets)
     syn = np.array(syn_onset)
-    return Windows(feat, pid, np.array(cids), np.array(stands), prompts, onset,
+    stand = np.array(stands)
+    clock = np.array(clocks, float)
+    # its own stream: the windows and every other draw are those of a run without the clock
+    clock[stand] = np.random.default_rng(seed + 11).uniform(0, CLOCK_CAP, int(stand.sum())).round()
+    return Windows(feat, pid, np.array(cids), stand, prompts, onset,
                    sampling_weights(np.array(actions), onset, synthetic_onset=syn, onset_share=onset_share),
-                   synthetic_onset=syn)
+                   synthetic_onset=syn, clock=clock)

@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from .data import T_HIST
+from .data import CLOCK_CAP, T_HIST
 from .features import FEAT_DIM
 
 
@@ -45,13 +45,20 @@ class VelocityField(nn.Module):
     MiniLM embeddings of short motion labels share a large common component, which left the
     prompts close together. ``hist_mask`` (training only) replaces the history tokens by a
     learned null history (history dropout).
+
+    With ``clock`` (adaln only) the condition row ``text`` is (B, 384 + 1): the prompt embedding, then
+    the prompt clock (frames since the prompted action began, read up to ``data.CLOCK_CAP``), which
+    joins time and text in every block's condition; it is not dropped with the text (CFG), and its
+    embedding starts at zero, so a clocked field starts as the field without it.
     """
 
     def __init__(self, latent_dim: int = 64, n_tokens: int = 4, d_model: int = 128,
                  layers: int = 3, heads: int = 4, text_dim: int = 384, adaln: bool = False,
-                 text_bank: int = 0, text_tau: float = 0.05, text_keys: int = 0):
+                 text_bank: int = 0, text_tau: float = 0.05, text_keys: int = 0, clock: bool = False):
         super().__init__()
-        self.latent_dim, self.n_tokens, self.adaln = latent_dim, n_tokens, adaln
+        if clock and not adaln:
+            raise ValueError("the prompt clock conditions the AdaLN blocks: it needs adaln=True")
+        self.latent_dim, self.n_tokens, self.adaln, self.text_dim = latent_dim, n_tokens, adaln, text_dim
         self.text_tau = text_tau
         if text_bank:
             # the training prompts' embeddings (filled by train.py): a prompt is read as a
@@ -73,6 +80,12 @@ class VelocityField(nn.Module):
         self.hist_in = nn.Linear(FEAT_DIM, d_model)
         self.null_text = nn.Parameter(torch.zeros(d_model))
         self.time_mlp = nn.Sequential(nn.Linear(64, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
+        if clock:
+            self.clock_mlp = nn.Sequential(nn.Linear(32, d_model), nn.SiLU(), nn.Linear(d_model, d_model))
+            nn.init.zeros_(self.clock_mlp[2].weight)
+            nn.init.zeros_(self.clock_mlp[2].bias)
+        else:
+            self.clock_mlp = None
         self.pos = nn.Parameter(torch.randn(n_tokens + 2 + T_HIST, d_model) * 0.02)
         if adaln:
             self.register_buffer("text_mean", torch.zeros(text_dim))
@@ -107,6 +120,24 @@ class VelocityField(nn.Module):
         a = 100.0 * u[:, None] * freqs[None]
         return self.time_mlp(torch.cat([a.sin(), a.cos()], -1))
 
+    def _clock(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B,) frames since the action began -> (B, d_model): sines of the clock read up to the cap."""
+        frac = frames.clamp(0, CLOCK_CAP) / CLOCK_CAP
+        freqs = torch.exp(torch.linspace(0.0, math.log(32.0), 16, dtype=frames.dtype))
+        a = math.pi * frac[:, None] * freqs[None]
+        return self.clock_mlp(torch.cat([a.sin(), a.cos()], -1))
+
+    def split_condition(self, text: torch.Tensor) -> tuple:
+        """The condition row -> (prompt embedding (B, 384), clock (B,) or None), checking its width."""
+        want = self.text_dim + (1 if self.clock_mlp is not None else 0)
+        if text.shape[-1] != want:
+            raise ValueError(f"this field reads a condition row of {want} columns "
+                             f"({'embedding + prompt clock' if self.clock_mlp is not None else 'the embedding'}); "
+                             f"got {text.shape[-1]}")
+        if self.clock_mlp is None:
+            return text, None
+        return text[:, :-1], text[:, -1]
+
     def key_rows(self) -> torch.Tensor:
         """(K,) the bank row each retrieval key reads as (the bank's own rows without keys)."""
         return torch.arange(len(self.text_bank)) if self.key_value is None else self.key_value
@@ -125,9 +156,11 @@ class VelocityField(nn.Module):
         return self.retrieval_weights(text) @ values
 
     def forward(self, z, u, hist, text, text_mask=None, hist_mask=None):
-        """z (B, D), u (B,), hist (B, 2, 56), text (B, 384); text_mask (B,) bool, False = null
-        text; hist_mask (B,) bool, False = null history (adaln only)."""
+        """z (B, D), u (B,), hist (B, 2, 56), text (B, 384), or (B, 385) with the prompt clock last
+        (``clock``); text_mask (B,) bool, False = null text; hist_mask (B,) bool, False = null history
+        (adaln only)."""
         B = z.shape[0]
+        text, clock = self.split_condition(text)
         zt = self.z_in(z.view(B, self.n_tokens, self.tok))
         if self.text_bank is not None:
             text = self.retrieve(text)
@@ -144,6 +177,8 @@ class VelocityField(nn.Module):
         x = torch.cat([zt, tu[:, None], tt[:, None], ht], 1) + self.pos
         if self.adaln:
             c = tu + tt
+            if clock is not None:
+                c = c + self._clock(clock)
             for blk in self.blocks:
                 x = blk(x, c)
         else:
@@ -172,6 +207,14 @@ class FlowEnsemble(nn.Module):
         for m in self.members[1:]:
             v = v + m(z, u, hist, text, text_mask, hist_mask)
         return v / len(self.members)
+
+
+def condition_row(embedding: torch.Tensor, clock: torch.Tensor | None) -> torch.Tensor:
+    """(B, 384) prompt embeddings -> a field's condition row: as is, or with the prompt clock (B,)
+    (frames since the action began) appended as column 385 (a clocked field)."""
+    if clock is None:
+        return embedding
+    return torch.cat([embedding, clock.to(embedding.dtype)[:, None]], 1)
 
 
 def cfg_scale(u, start: torch.Tensor, end: torch.Tensor):

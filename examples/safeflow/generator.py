@@ -30,7 +30,7 @@ class SafeFlowModel(nn.Module):
     """VAE + velocity fields + normalisation statistics, as stored in the checkpoint."""
 
     def __init__(self, latent_dim=64, hidden=512, d_model=128, layers=3, heads=4, n_tokens=4, adaln=False,
-                 text_bank=0, text_tau=0.05, text_keys=0, reflow_layers=None, flow_members=1):
+                 text_bank=0, text_tau=0.05, text_keys=0, reflow_layers=None, flow_members=1, clock=False):
         super().__init__()
         self.config = dict(latent_dim=latent_dim, hidden=hidden, d_model=d_model, layers=layers,
                            heads=heads, n_tokens=n_tokens, adaln=adaln)
@@ -42,8 +42,10 @@ class SafeFlowModel(nn.Module):
             self.config.update(reflow_layers=reflow_layers)
         if flow_members > 1:  # the teacher is an ensemble of fields (ensemble.py)
             self.config.update(flow_members=flow_members)
+        if clock:  # the fields read the prompt clock (flow.VelocityField, train.py --clock)
+            self.config.update(clock=True)
         self.vae = MotionVAE(latent_dim, hidden)
-        kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau, text_keys=text_keys)
+        kw = dict(adaln=adaln, text_bank=text_bank, text_tau=text_tau, text_keys=text_keys, clock=clock)
         if flow_members > 1:
             self.flow: VelocityField | FlowEnsemble = FlowEnsemble(
                 [VelocityField(latent_dim, n_tokens, d_model, layers, heads, **kw) for _ in range(flow_members)])
@@ -103,6 +105,11 @@ class SafeFlowGenerator:
     Each :meth:`sample` turns the last two executed frames and a (384,) MiniLM embedding into
     the next 8 frames (0.16 s at 50 fps), in the world frame continuing the history.
 
+    A checkpoint trained with the prompt clock (``train.py --clock``) also reads how long the prompt
+    has been running: the generator counts it itself, 0 at the first sample of an embedding and
+    8 frames more at each further sample of the same embedding; another embedding, or
+    :meth:`reset_clock` (called by :func:`rollout.stream` before each rollout), starts it again.
+
     Args:
         model: a loaded :class:`SafeFlowModel`.
         variant: ``"flow"`` (NFE 10, CFG 5 -> 3), ``"guided"`` (the same plus physics guidance)
@@ -137,6 +144,18 @@ class SafeFlowGenerator:
         self.cost = PhysicsCost(self.kin, guidance)
         self.guidance = (self.cost, guidance) if guided else None
         self.q_min, self.q_max = joint_limits(self.kin)
+        self.uses_clock = bool(model.config.get("clock", False))
+        self._clock: Optional[tuple] = None  # (embedding bytes, frames since that prompt began)
+
+    def reset_clock(self) -> None:
+        """The next sample starts the prompt clock at 0 (a new rollout of the same prompt)."""
+        self._clock = None
+
+    def _advance_clock(self, embedding: np.ndarray) -> float:
+        key = np.asarray(embedding, np.float32).tobytes()
+        frames = self._clock[1] + T_FUT if self._clock is not None and self._clock[0] == key else 0
+        self._clock = (key, frames)
+        return float(frames)
 
     # -- protocol -------------------------------------------------------------------------
     def velocity(self, z: torch.Tensor, u, cond: dict) -> torch.Tensor:
@@ -157,16 +176,24 @@ class SafeFlowGenerator:
         v = guided_cfg_velocity(self.net, z32, u, cond["hist"], cond["text"], cond["cfg"][:, 0], cond["cfg"][:, 1])
         return v.to(z.dtype)
 
-    def make_cond(self, history: Segment, embedding: np.ndarray) -> dict:
-        """The condition of one sample (batch of 1): history features, text, CFG, executed frames."""
+    def make_cond(self, history: Segment, embedding: np.ndarray, clock: Optional[float] = None) -> dict:
+        """The condition of one sample (batch of 1): history features, text, CFG, executed frames.
+
+        ``clock``: frames since the prompt began, for a clocked checkpoint (``uses_clock``; then
+        required and the last column of ``text``); ignored otherwise."""
         self._check(history, embedding)
+        text = torch.tensor(np.asarray(embedding), dtype=torch.float32)[None]
+        if self.uses_clock:
+            if clock is None or not np.isfinite(clock) or clock < 0:
+                raise InputValidationError(f"this checkpoint reads the prompt clock: give frames >= 0; got {clock!r}")
+            text = torch.cat([text, torch.tensor([[float(clock)]])], 1)
         h = history.tail(T_HIST)
         f = history_features(self.kin, h.joint_pos, h.root_pos, h.root_quat_wxyz, self.fps)
         hist_n = (torch.from_numpy(f) - self.model.feat_mean) / self.model.feat_std
         rpy = quat_to_euler_zyx(h.root_quat_wxyz)
         return {
             "hist": hist_n[None].float(),
-            "text": torch.tensor(np.asarray(embedding), dtype=torch.float32)[None],
+            "text": text,
             "cfg": torch.tensor([self.cfg], dtype=torch.float32),
             "hist_q": torch.tensor(np.array(h.joint_pos), dtype=torch.float32)[None],
             "hist_root": torch.tensor(np.array(h.root_pos), dtype=torch.float32)[None],
@@ -175,7 +202,8 @@ class SafeFlowGenerator:
 
     def sample(self, history: Segment, embedding: np.ndarray, *, probe=None, seed: Optional[int] = None) -> Segment:
         """The next 8 frames after ``history`` (see the class docstring)."""
-        cond = self.make_cond(history, embedding)
+        self._check(history, embedding)
+        cond = self.make_cond(history, embedding, self._advance_clock(embedding) if self.uses_clock else None)
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         z0 = torch.randn(1, self.model.config["latent_dim"], generator=gen)
         z = integrate(self.model, self.net, z0, cond, self.nfe, self.guidance, probe, self.velocity)

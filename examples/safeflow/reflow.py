@@ -170,7 +170,8 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
     histories (the student's visited states, DAgger-style) are where the guided teacher's
     collision barrier acts. ``embeddings`` (P, 384) are training prompts; returns ``n`` rows in
     the layout of :func:`teacher_pairs`'s ``cond`` with the teacher's CFG ``cfg`` (start, end). ``weights``
-    (P,) are the prompts' sampling probabilities (default uniform).
+    (P,) are the prompts' sampling probabilities (default uniform). A clocked model's rows carry the
+    rollout's own clock (frames since its start at each cut).
     """
     from flowguard.protocols import Segment
 
@@ -185,7 +186,7 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
         seg = stream(gen, e, frames, seed=int(rng.integers(1 << 30)))
         for s in range(2, frames - 8, 8):
             h = Segment(seg.joint_pos[s - 2:s], seg.root_pos[s - 2:s], seg.root_quat_wxyz[s - 2:s], seg.fps)
-            rows.append(gen.make_cond(h, e))
+            rows.append(gen.make_cond(h, e, clock=float(s - 2)))
     rows = rows[:n]
     cond = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
     cond["cfg"] = torch.tensor([list(cfg)], dtype=torch.float32).expand(n, 2).clone()

@@ -34,6 +34,8 @@ def stream(generator, embedding: np.ndarray, frames: int, seed: int = 0,
     if frames <= 0:
         raise InputValidationError(f"frames must be positive; got {frames}")
     history = history or generator.initial_history()
+    if hasattr(generator, "reset_clock"):  # a clocked SafeFlow generator: this rollout's prompt starts now
+        generator.reset_clock()
     parts, n, k = [], 0, 0
     while n < frames:
         t0 = time.perf_counter()

@@ -29,6 +29,7 @@ import torch
 from .data import T_FUT, T_HIST, Windows
 from .features import CONTACT_HEIGHT, CONTACT_SPEED, INCREMENTAL, decode, euler_zyx_to_quat
 from .fk import G1Kinematics, quat_wxyz_to_matrix
+from .flow import condition_row
 from .generator import integrate
 
 __all__ = ["chain_starts", "next_history", "RolloutPool", "vae_rollout_windows"]
@@ -89,6 +90,7 @@ class RolloutPool:
         fn: (N, 10, 56) normalised windows; ``prompt_ids`` (N, K) as in :class:`data.Windows`.
         starts: per depth d (1..max), the chain starts of :func:`chain_starts`.
         weights: (N,) sampling weights of the windows (the chain's *last* window's weight is used).
+        clock: (N,) the windows' prompt clocks (:class:`data.Windows`) for a clocked field, else None.
     """
 
     model: torch.nn.Module
@@ -101,9 +103,14 @@ class RolloutPool:
     fps: float
     nfe: int = 5
     cfg: tuple = (5.0, 3.0)
+    clock: torch.Tensor | None = None
+
+    def _text(self, rows: np.ndarray, rng: np.random.Generator, pick_prompts) -> torch.Tensor:
+        text = self.emb[pick_prompts(self.prompt_ids[rows], rng)]
+        return condition_row(text, None if self.clock is None else self.clock[torch.from_numpy(rows)])
 
     def generate(self, n: int, rng: np.random.Generator, pick_prompts) -> tuple:
-        """n rollout windows: (windows (n, 10, 56) normalised, text (n, 384), depth (n,))."""
+        """n rollout windows: (windows (n, 10, 56) normalised, condition rows (n, 384 [+ 1]), depth (n,))."""
         m = self.model
         depths = rng.integers(1, max(self.starts) + 1, size=n)
         wins, texts, ds = [], [], []
@@ -114,7 +121,7 @@ class RolloutPool:
             rows = cand[rng.choice(len(cand), size=k, p=w / w.sum())]
             hist = self.fn[rows, :T_HIST]
             for j in range(int(d)):
-                text = self.emb[pick_prompts(self.prompt_ids[rows + T_FUT * j], rng)]
+                text = self._text(rows + T_FUT * j, rng, pick_prompts)
                 z0 = torch.randn(k, m.config["latent_dim"])
                 cond = {"hist": hist, "text": text, "cfg": torch.tensor([list(self.cfg)]).expand(k, 2)}
                 z = integrate(m, m.flow, z0, cond, self.nfe)  # the flow variant's sampler, unguided
@@ -123,7 +130,7 @@ class RolloutPool:
                     hist = (next_history(fut, self.kin, self.fps) - m.feat_mean) / m.feat_std
             last = rows + T_FUT * int(d)
             wins.append(torch.cat([hist, self.fn[last, T_HIST:]], 1))
-            texts.append(self.emb[pick_prompts(self.prompt_ids[last], rng)])
+            texts.append(self._text(last, rng, pick_prompts))
             ds.append(np.full(k, d))
         return torch.cat(wins), torch.cat(texts), np.concatenate(ds)
 

@@ -26,7 +26,7 @@ from .distribution_matching import DistributionMatcher
 from .ensemble import storage_state_dict
 from .features import decode, euler_zyx_to_matrix
 from .fk import G1Kinematics
-from .flow import FlowEnsemble
+from .flow import FlowEnsemble, condition_row
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
 from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, repeat_rows,
@@ -272,6 +272,10 @@ def main(argv=None) -> int:
                     help="add the left-right mirror image of every clip (prompts' sides swapped): twice the data "
                          "per action, left and right balanced")
     ap.add_argument("--d-model", type=int, default=128, help="velocity field width (new models / --fresh-flow)")
+    ap.add_argument("--clock", action="store_true",
+                    help="new fields (a new model or --fresh-flow) also read the prompt clock: frames since the "
+                         "prompted action began (data.Windows.clock, up to data.CLOCK_CAP), so a one-shot action "
+                         "can tell it has been done")
     ap.add_argument("--flow-lr", type=float, default=5e-4, help="flow: peak learning rate (one-cycle)")
     ap.add_argument("--rollout-start", type=float, default=0.5,
                     help="flow: fraction of the flow steps after which rollout rows enter the batches")
@@ -310,6 +314,10 @@ def main(argv=None) -> int:
     if args.continue_flow and args.fresh_flow:
         print("error: --continue-flow and --fresh-flow exclude each other", file=sys.stderr)
         raise SystemExit(2)
+    if args.clock and (args.legacy or args.student_adv > 0):
+        print("error: --clock needs the AdaLN fields (not --legacy) and no --student-adv (its critic reads the "
+              "embedding alone)", file=sys.stderr)
+        raise SystemExit(2)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
         args.student_rollouts = min(args.student_rollouts, 256)
@@ -337,6 +345,12 @@ def main(argv=None) -> int:
         raise SystemExit(2)
     if ck is not None and not args.mirror and ck.get("recipe", {}).get("mirror", False):
         args.mirror = True  # the resumed VAE, flow and prompt bank were trained on the mirrored data
+    if ck is not None and not args.fresh_flow:
+        if args.clock and not ck["config"].get("clock", False):
+            print("error: --clock trains new fields: with --resume, add --fresh-flow (the resumed fields read no clock)",
+                  file=sys.stderr)
+            raise SystemExit(2)
+        args.clock = bool(ck["config"].get("clock", False))  # the resumed fields read the clock or do not
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
     if args.mirror:
@@ -358,7 +372,7 @@ def main(argv=None) -> int:
     curves = {}
     model = SafeFlowModel(layers=args.layers, d_model=args.d_model, adaln=not args.legacy,
                           text_bank=len(win.prompts) if args.text_tau > 0 else 0, text_tau=args.text_tau or 0.05,
-                          reflow_layers=args.reflow_layers)
+                          reflow_layers=args.reflow_layers, clock=args.clock)
     feat = torch.from_numpy(win.feat)
     ftr = feat[torch.from_numpy(tr)]
     if args.resume:
@@ -366,7 +380,7 @@ def main(argv=None) -> int:
             old = SafeFlowModel(**ck["config"])
             old.load_state_dict(ck["state_dict"])
             model = SafeFlowModel(**{**ck["config"], "layers": args.layers, "d_model": args.d_model,
-                                     "reflow_layers": args.reflow_layers})
+                                     "reflow_layers": args.reflow_layers, "clock": args.clock})
             model.vae.load_state_dict(old.vae.state_dict())
             for name in ("feat_mean", "feat_std", "z_mean", "z_std", "stand_pose"):
                 getattr(model, name).copy_(getattr(old, name))
@@ -410,6 +424,14 @@ def main(argv=None) -> int:
     fn = (feat - mean) / std
     fn_tr, fn_va = fn[torch.from_numpy(tr)], fn[torch.from_numpy(~tr)]
     pid_tr = win.prompt_ids[tr]
+    # the windows' prompt clocks, for clocked fields (None: the condition row is the embedding alone)
+    clock_all = torch.from_numpy(win.clock).float() if args.clock else None
+    clock_tr = clock_all[torch.from_numpy(tr)] if args.clock else None
+    clock_va = clock_all[torch.from_numpy(~tr)] if args.clock else None
+
+    def condition(text: torch.Tensor, clocks: torch.Tensor | None, rows) -> torch.Tensor:
+        """Condition rows of prompt embeddings ``text`` for the windows ``rows`` of ``clocks``."""
+        return condition_row(text, None if clocks is None else clocks[rows])
 
     # ---- VAE -----------------------------------------------------------------------------
     vae = model.vae
@@ -498,7 +520,7 @@ def main(argv=None) -> int:
 
     vgen = torch.Generator().manual_seed(1)
     vidx = torch.randint(len(zn_va), (1024,), generator=vgen)
-    vtext = emb[_pick_prompts(pid_va[vidx.numpy()], np.random.default_rng(1))]
+    vtext = condition(emb[_pick_prompts(pid_va[vidx.numpy()], np.random.default_rng(1))], clock_va, vidx)
 
     def val_loss(net):
         with torch.no_grad():
@@ -507,7 +529,7 @@ def main(argv=None) -> int:
 
     def flow_batch():
         idx = draw(args.batch)
-        text = emb[_pick_prompts(pid_tr[idx.numpy()], rng)]
+        text = condition(emb[_pick_prompts(pid_tr[idx.numpy()], rng)], clock_tr, idx)
         mask = torch.rand(args.batch) > args.text_drop  # condition dropout for classifier-free guidance
         w = fn_tr[idx].clone()
         # perturbed history (also breaks the shortcut of two exact frames identifying the clip,
@@ -532,7 +554,7 @@ def main(argv=None) -> int:
     pool = None
     if args.rollout_share > 0 and args.flow_steps > 0:
         pool = RolloutPool(model, kin, fn, win.prompt_ids, emb, train_chains, win.weight, fps=50.0,
-                            cfg=tuple(args.rollout_cfg or args.cfg))
+                            cfg=tuple(args.rollout_cfg or args.cfg), clock=clock_all)
         log("rollout chains: " + ", ".join(f"depth {d}: {len(v)}" for d, v in train_chains.items()))
 
     def rollout_rows() -> int:
@@ -570,7 +592,7 @@ def main(argv=None) -> int:
         idx = draw(n_conditions)
     hq, hr, hrpy = history_frames(feat[torch.from_numpy(tr)][idx, :2])
     cond = {
-        "hist": fn_tr[idx, :2], "text": emb[_pick_prompts(pid_tr[idx.numpy()], rng)],
+        "hist": fn_tr[idx, :2], "text": condition(emb[_pick_prompts(pid_tr[idx.numpy()], rng)], clock_tr, idx),
         "cfg": torch.tensor([list(args.cfg)]).expand(len(idx), 2),
         "hist_q": hq, "hist_root": hr, "hist_rpy": hrpy,
     }
@@ -667,7 +689,7 @@ def main(argv=None) -> int:
         still = None
         if args.still_weight > 0:
             if draws.get("still") is None or len(draws["still"]) != len(pairs["z0"]):
-                draws["still"] = torch.cdist(pairs["text"], stand_emb).min(1).values < 1e-5
+                draws["still"] = torch.cdist(pairs["text"][:, :stand_emb.shape[1]], stand_emb).min(1).values < 1e-5
                 log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
             still = draws["still"][i]
         decoded = (args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0 or args.student_skate > 0
@@ -748,7 +770,7 @@ def main(argv=None) -> int:
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
                                                           "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher",
                                                           "pair_noises", "student_adv", "adv_lr", "adv_critic", "student_seed",
-                                                          "student_dmd", "dmd_lr", "dmd_fake_steps")}}
+                                                          "student_dmd", "dmd_lr", "dmd_fake_steps", "clock")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.reflow.text_bank is not None:  # the bank every field shares
         phrasings = read_paraphrases(args.text_keys)

@@ -1,0 +1,170 @@
+"""The prompt clock (train.py --clock): frames since the prompted action began, as the training
+windows carry it, as a clocked velocity field reads it and as the generator counts it."""
+
+import numpy as np
+import pytest
+import torch
+
+from examples.safeflow.data import CLOCK_CAP, Clip, action_start, make_windows
+from examples.safeflow.features import encode, euler_zyx_to_quat, foot_contacts
+from examples.safeflow.flow import VelocityField, condition_row
+from examples.safeflow.generator import SafeFlowGenerator, SafeFlowModel
+from examples.safeflow.rollout import stream
+from examples.safeflow.rollout_training import RolloutPool
+from flowguard.errors import InputValidationError
+
+LEAD_IN = 25
+
+
+@pytest.fixture(scope="module")
+def kin():
+    from examples.safeflow.fk import G1Kinematics
+
+    return G1Kinematics()
+
+
+def _clip_with_lead_in(T=120):
+    """Still for LEAD_IN frames, then walking along x at 0.5 m/s with the left knee (joint 3) on a
+    strictly rising ramp, so every moving frame's knee angle names its frame."""
+    jp = np.zeros((T, 29))
+    jp[:, 3] = 0.3 + 0.004 * np.maximum(np.arange(T) - LEAD_IN + 1, 0)
+    x = 0.5 / 50.0 * np.maximum(np.arange(T) - LEAD_IN + 1, 0)
+    root = np.c_[x, np.zeros(T), np.full(T, 0.78)]
+    quat = np.tile(euler_zyx_to_quat(np.array([0.0, 0.0, 0.0])), (T, 1))
+    return Clip("ramp_walk", jp, root, quat, ["walk forward"], "walk")
+
+
+def test_windows_carry_the_frames_since_the_action_began(kin):
+    clip = _clip_with_lead_in()
+    assert action_start(clip) == LEAD_IN
+    win = make_windows([clip], kin, onset_per_clip=4, seed=3)
+    real = (win.clip_ids == 0) & ~win.synthetic_onset
+    s = np.arange(real.sum())                        # real windows are stored frame by frame
+    moving = real & ~win.stand
+    np.testing.assert_array_equal(win.clock[moving], np.maximum(0, s + 2 - LEAD_IN)[moving[real]])
+    # stand windows: a clock anywhere in [0, cap] ("stand" is the same whenever it is asked for)
+    st = win.clock[win.stand]
+    assert len(st) > 5 and st.min() >= 0 and st.max() <= CLOCK_CAP and len(np.unique(st)) > 3
+    # synthetic onsets: once past the blend, the window's last frame is the clip's frame
+    # action_start + clock + 7 (found by the knee ramp in the clip's own encoding, not by the formula)
+    con = foot_contacts(kin, clip.joint_pos, clip.root_pos, clip.root_quat, 50.0)
+    f = encode(clip.joint_pos, clip.root_pos, clip.root_quat, con)
+    knee = f[:, 10 + 3]
+    syn = np.flatnonzero(win.synthetic_onset)
+    matched = 0
+    for r in syn:
+        hits = [np.flatnonzero(np.abs(knee - v) < 1e-6) for v in win.feat[r, -3:, 10 + 3]]
+        # the last three frames on three consecutive moving clip frames (a blend frame can cross a
+        # clip value once, never three in a row)
+        if all(len(h) == 1 and h[0] > LEAD_IN for h in hits) and hits[2][0] - hits[0][0] == 2:
+            assert hits[2][0] == LEAD_IN + win.clock[r] + 7
+            matched += 1
+    assert matched >= 4 and win.clock[syn].min() == 0  # the natural onset starts at 0
+
+
+def _tiny_field(clock: bool) -> VelocityField:
+    torch.manual_seed(0)
+    return VelocityField(d_model=32, layers=1, heads=2, adaln=True, clock=clock)
+
+
+def test_a_clocked_field_starts_as_the_unclocked_one_and_reads_the_clock_up_to_the_cap():
+    plain, clocked = _tiny_field(False), _tiny_field(True)
+    for f in (plain, clocked):  # non-zero gates and output so the condition reaches the velocity
+        for p in f.parameters():
+            torch.nn.init.normal_(p, std=0.2)
+    missing, unexpected = clocked.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("clock_mlp.") for k in missing)
+    torch.nn.init.zeros_(clocked.clock_mlp[2].weight)
+    torch.nn.init.zeros_(clocked.clock_mlp[2].bias)
+    g = torch.Generator().manual_seed(1)
+    z, u = torch.randn(3, 64, generator=g), torch.rand(3, generator=g)
+    hist, text = torch.randn(3, 2, 56, generator=g), torch.randn(3, 384, generator=g)
+    v0 = plain(z, u, hist, text)
+    for c in (0.0, 40.0, 500.0):  # zero-initialised clock embedding: exactly the plain field
+        v = clocked(z, u, hist, condition_row(text, torch.full((3,), c)))
+        torch.testing.assert_close(v, v0, rtol=0, atol=1e-6)
+    torch.nn.init.normal_(clocked.clock_mlp[2].weight, std=0.5)
+    read = {c: clocked(z, u, hist, condition_row(text, torch.full((3,), c))) for c in (0.0, 40.0, CLOCK_CAP, 500.0)}
+    assert (read[0.0] - read[40.0]).abs().max() > 1e-3
+    torch.testing.assert_close(read[500.0], read[float(CLOCK_CAP)])  # past the cap: read as the cap
+    # classifier-free guidance drops the text, not the clock
+    mask = torch.zeros(3, dtype=torch.bool)
+    n0 = clocked(z, u, hist, condition_row(text, torch.zeros(3)), mask)
+    n40 = clocked(z, u, hist, condition_row(text, torch.full((3,), 40.0)), mask)
+    assert (n0 - n40).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="385"):
+        clocked(z, u, hist, text)
+    with pytest.raises(ValueError, match="384"):
+        plain(z, u, hist, condition_row(text, torch.zeros(3)))
+    with pytest.raises(ValueError, match="adaln"):
+        VelocityField(adaln=False, clock=True)
+
+
+def _clocked_generator() -> SafeFlowGenerator:
+    torch.manual_seed(0)
+    model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True, clock=True)
+    assert model.config["clock"] is True
+    return SafeFlowGenerator(model, "reflow", num_threads=None)
+
+
+def test_the_generator_counts_the_clock_per_prompt_and_restarts_it():
+    gen = _clocked_generator()
+    seen = []
+    probe = lambda fn, z, u, cond: seen.append(float(cond["text"][0, -1]))  # noqa: E731
+    rng = np.random.default_rng(0)
+    e1, e2 = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 384)).astype(np.float32))
+    h = gen.initial_history()
+    for e in (e1, e1, e1, e2, e2):
+        h = gen.sample(h, e, probe=probe, seed=0).tail(2)
+    gen.reset_clock()
+    gen.sample(h, e2, probe=probe, seed=0)
+    assert seen == [0.0, 8.0, 16.0, 0.0, 8.0, 0.0]
+    seen.clear()
+    for _ in range(2):  # every streamed rollout starts its prompt at 0
+        stream(gen, e1, 20)
+        seen.append(gen._clock[1])
+    assert seen == [16, 16]
+    with pytest.raises(InputValidationError, match="clock"):
+        gen.make_cond(h, e1)
+    with pytest.raises(InputValidationError, match="clock"):
+        gen.make_cond(h, e1, clock=float("nan"))
+    assert gen.make_cond(h, e1, clock=24.0)["text"].shape == (1, 385)
+    # a bad input does not advance the clock
+    before = gen._clock
+    with pytest.raises(InputValidationError):
+        gen.sample(h, np.full(384, np.nan, np.float32))
+    assert gen._clock == before
+
+
+def test_rollout_pool_rows_carry_the_clock_of_the_window_they_train_on(kin):
+    gen = _clocked_generator()
+    n, L = 40, 10
+    fn = torch.randn(n, L, 56) * 0.1
+    clock = torch.arange(n, dtype=torch.float32) * 3.0
+    emb = torch.nn.functional.normalize(torch.randn(2, 384), dim=-1)
+    starts = {1: np.arange(0, 20), 2: np.arange(0, 12)}
+    pool = RolloutPool(gen.model, kin, fn, np.zeros((n, 1), int), emb, starts, np.ones(n), fps=50.0, nfe=1,
+                       cfg=(1.0, 1.0), clock=clock)
+    windows, text, depth = pool.generate(16, np.random.default_rng(0), lambda pid, rng: pid[:, 0])
+    assert text.shape == (16, 385) and windows.shape == (16, L, 56)
+    last = (text[:, -1] / 3.0).round().long().numpy()
+    for d in (1, 2):  # each row's clock is that of the chain's last window, 8 frames per primitive on
+        rows = last[depth == d] - 8 * d
+        assert np.isin(rows, starts[d]).all()
+        torch.testing.assert_close(windows[depth == d, 2:], fn[last[depth == d], 2:])
+
+
+@pytest.mark.parametrize("argv", [["--clock", "--legacy"], ["--clock", "--student-adv", "0.1"], ["--clock", "--resume"]])
+def test_clock_training_options_fail_closed(argv, capsys):
+    """The clock conditions AdaLN blocks, the critic reads embeddings alone, and a resumed field that
+    was trained without the clock cannot read one (a fresh flow can)."""
+    from examples.safeflow import CHECKPOINT
+    from examples.safeflow.train import main
+
+    if argv[-1] == "--resume":
+        if not CHECKPOINT.exists():
+            pytest.skip(f"no shipped checkpoint at {CHECKPOINT}")
+        argv = argv + [str(CHECKPOINT)]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
