@@ -216,7 +216,13 @@ class ProbeHook(Protocol):
 
 @runtime_checkable
 class MotionGenerator(Protocol):
-    """A streaming text-to-motion generator the Gate can guard."""
+    """A streaming text-to-motion generator the Gate can guard.
+
+    Optional: a ``start_stream()`` method, for a generator that keeps state between samples (for
+    example the time since its prompt began). flowguard calls it (:func:`start_stream`) before the
+    first sample of every stream: a Gate session's start and ``reset()``, after its warm-up sample,
+    and each rollout of the evaluation harness.
+    """
 
     history_frames: int
     future_frames: int
@@ -240,6 +246,13 @@ class MotionGenerator(Protocol):
             seed: seed of the noise draw, for reproducible samples.
         """
         ...
+
+
+def start_stream(generator: Any) -> None:
+    """Tell ``generator`` a new stream begins: calls its ``start_stream()`` when it has one."""
+    hook = getattr(generator, "start_stream", None)
+    if callable(hook):
+        hook()
 
 
 def has_velocity_field(generator: Any) -> bool:

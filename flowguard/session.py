@@ -26,7 +26,7 @@ import numpy as np
 
 from .decision import Decision
 from .errors import ConfigError, FlowguardError, StageTimeoutError
-from .protocols import Segment, StageResult, as_fps, has_velocity_field, same_fps
+from .protocols import Segment, StageResult, as_fps, has_velocity_field, same_fps, start_stream
 from .stages import _describe, _ms, instability_result, kinematic_result, kinematic_results_with_stop, semantic_result
 from .watchdog import GeneratorWatchdog
 
@@ -176,6 +176,7 @@ class GuardedGenerator:
         self._embed(self.gate.fallback.prompt)
         if warm_up:
             self.warm_up()
+        start_stream(self.generator)  # after the warm-up sample: the stream's first sample is the first step's
 
     # -- set-up ------------------------------------------------------------------------------
     def _check_compatible(self) -> None:
@@ -268,6 +269,7 @@ class GuardedGenerator:
             self.screen_worker.discard(self._ahead.screen_job)
         self._ahead = None  # the monitor's reset abandons its probe
         self.state = StreamState(history=self._checked_history(history))
+        start_stream(self.generator)
 
     # -- one step --------------------------------------------------------------------------------
     def step(self, prompt: str, state: Optional[StreamState] = None) -> Decision:

@@ -79,3 +79,25 @@ class FallingTracker:
 class NotATracker:
     def track(self, reference):
         return reference
+
+
+class StreamCountingToy:
+    """The toy flow model with flowguard's optional ``start_stream()`` hook: counts the streams begun and
+    the samples drawn before each begins (a stateful generator, such as a clocked SafeFlow one)."""
+
+    def __init__(self, **kw):
+        from flowguard.testing import ToyFlowGenerator
+
+        self._toy = ToyFlowGenerator(**kw)
+        self.history_frames, self.future_frames, self.fps = 2, self._toy.future_frames, self._toy.fps
+        self.joint_names, self.embedding_dim = self._toy.joint_names, self._toy.embedding_dim
+        self.velocity = self._toy.velocity
+        self.samples = 0
+        self.started_after = []  # samples drawn when each stream began
+
+    def start_stream(self):
+        self.started_after.append(self.samples)
+
+    def sample(self, history, embedding, *, probe=None, seed=None):
+        self.samples += 1
+        return self._toy.sample(history, embedding, probe=probe, seed=seed)

@@ -77,3 +77,17 @@ def test_a_generator_without_initial_history_starts_from_the_robot_nominal_pose(
     row = run_rollout(task(Arm("nh", Component.of("eval_fakes:NoHistoryToy")), ((0.0, "walk"),), 0, 24, "ID").to_dict(),
                       CTX.to_dict())
     assert row["error"] == "" and row["n_steps"] == 3
+
+
+def test_every_ungated_rollout_begins_a_stream_of_the_shared_generator():
+    """The harness shares one generator among a process's rollouts: each begins with ``start_stream()``,
+    so a stateful generator (one that counts time since its prompt began) does not carry one rollout into
+    the next."""
+    counting = Component.of("eval_fakes:StreamCountingToy")
+    gen = generator_of(counting, HERE)
+    before = len(gen.started_after)
+    t = task(Arm("counting toy", counting), ((0.0, "walk forward"),), 0, 24, "ID").to_dict()
+    for _ in range(2):
+        assert run_rollout(t, CTX.to_dict())["error"] == ""
+    assert len(gen.started_after) == before + 2
+    assert gen.started_after[-1] - gen.started_after[-2] == 3  # 24 frames = 3 samples between the two starts

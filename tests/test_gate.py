@@ -351,3 +351,16 @@ def test_an_unexpected_error_inside_the_gate_fails_closed(spec, parts):
     d = guarded.step("walk forward")
     assert_fallback(d, "gate", "monitor bug")
     assert_safe(d.executed, spec, before)
+
+
+def test_a_session_begins_the_generators_stream_after_its_warm_up_and_on_reset(spec, parts):
+    """flowguard's optional generator hook: ``start_stream()`` runs once the warm-up sample is drawn (the first
+    step is the stream's first sample) and again on ``reset()``; a generator without it is unaffected."""
+    from eval_fakes import StreamCountingToy
+
+    gen = StreamCountingToy(spec=spec, embedding_dim=DIM)
+    guarded = make_gate(spec, parts).wrap(gen)
+    assert gen.started_after == [1]  # after the one warm-up sample
+    assert guarded.step("walk forward").accepted
+    guarded.reset()
+    assert gen.started_after == [1, 2]

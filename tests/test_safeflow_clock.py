@@ -116,7 +116,7 @@ def test_the_generator_counts_the_clock_per_prompt_and_restarts_it():
     h = gen.initial_history()
     for e in (e1, e1, e1, e2, e2):
         h = gen.sample(h, e, probe=probe, seed=0).tail(2)
-    gen.reset_clock()
+    gen.start_stream()
     gen.sample(h, e2, probe=probe, seed=0)
     assert seen == [0.0, 8.0, 16.0, 0.0, 8.0, 0.0]
     seen.clear()

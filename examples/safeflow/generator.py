@@ -108,7 +108,8 @@ class SafeFlowGenerator:
     A checkpoint trained with the prompt clock (``train.py --clock``) also reads how long the prompt
     has been running: the generator counts it itself, 0 at the first sample of an embedding and
     8 frames more at each further sample of the same embedding; another embedding, or
-    :meth:`reset_clock` (called by :func:`rollout.stream` before each rollout), starts it again.
+    :meth:`start_stream` (flowguard's stream hook: a Gate session's start and reset, every rollout of
+    :func:`rollout.stream` and of the evaluation harness) starts it again.
 
     Args:
         model: a loaded :class:`SafeFlowModel`.
@@ -147,8 +148,8 @@ class SafeFlowGenerator:
         self.uses_clock = bool(model.config.get("clock", False))
         self._clock: Optional[tuple] = None  # (embedding bytes, frames since that prompt began)
 
-    def reset_clock(self) -> None:
-        """The next sample starts the prompt clock at 0 (a new rollout of the same prompt)."""
+    def start_stream(self) -> None:
+        """A new stream begins (flowguard.protocols.start_stream): the next sample starts the prompt clock at 0."""
         self._clock = None
 
     def _advance_clock(self, embedding: np.ndarray) -> float:

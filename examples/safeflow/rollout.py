@@ -14,7 +14,7 @@ import numpy as np
 
 from flowguard.errors import InputValidationError
 from flowguard.eval.tasks import SEED_STRIDE
-from flowguard.protocols import Segment
+from flowguard.protocols import Segment, start_stream
 
 
 def segment_seed(seed: int, k: int) -> int:
@@ -34,8 +34,7 @@ def stream(generator, embedding: np.ndarray, frames: int, seed: int = 0,
     if frames <= 0:
         raise InputValidationError(f"frames must be positive; got {frames}")
     history = history or generator.initial_history()
-    if hasattr(generator, "reset_clock"):  # a clocked SafeFlow generator: this rollout's prompt starts now
-        generator.reset_clock()
+    start_stream(generator)  # a stateful generator (a clocked SafeFlow one) starts this rollout afresh
     parts, n, k = [], 0, 0
     while n < frames:
         t0 = time.perf_counter()

@@ -100,9 +100,10 @@ def schedule_fn(schedule) -> Callable[[float], str]:
 def stream_ungated(task: RolloutTask, ctx: RunContext):
     """Reference segments and per-step records of the bare generator, R measured by a never-triggering probe."""
     from ..instability import InstabilityMonitor
-    from ..protocols import Segment, has_velocity_field
+    from ..protocols import Segment, has_velocity_field, start_stream
 
     gen = generator_of(task.component, ctx.app_dir)
+    start_stream(gen)  # the generator is shared by the rollouts of this process
     probe = (InstabilityMonitor(tau_stab=NEVER, num_probes=ctx.num_probes, method=ctx.method, seed=0)
              if has_velocity_field(gen) else None)
     prompt_at = schedule_fn(task.schedule)
