@@ -124,8 +124,10 @@ def test_the_generator_counts_the_clock_per_prompt_and_restarts_it():
         stream(gen, e1, 20)
         seen.append(gen._clock[1])
     assert seen == [16, 16]
+    assert float(gen.make_cond(h, e1)["text"][0, -1]) == 24.0  # what the next sample of e1 reads
+    assert float(gen.make_cond(h, e2)["text"][0, -1]) == 0.0
     with pytest.raises(InputValidationError, match="clock"):
-        gen.make_cond(h, e1)
+        gen.make_cond(h, e1, clock=-8.0)
     with pytest.raises(InputValidationError, match="clock"):
         gen.make_cond(h, e1, clock=float("nan"))
     assert gen.make_cond(h, e1, clock=24.0)["text"].shape == (1, 385)

@@ -36,9 +36,12 @@ def test_protocol_attributes(gens):
 def test_sample_shapes_finite_and_seeded(gens, emb, variant):
     g = gens[variant]
     h = g.initial_history()
-    a = g.sample(h, emb, seed=3)
-    b = g.sample(h, emb, seed=3)
-    c = g.sample(h, emb, seed=4)
+
+    def first(seed):  # the first sample of a stream (a clocked checkpoint reads the prompt's clock, 0 here)
+        g.start_stream()
+        return g.sample(h, emb, seed=seed)
+
+    a, b, c = first(3), first(3), first(4)
     assert isinstance(a, Segment) and a.joint_pos.shape == (8, 29) and a.root_pos.shape == (8, 3)
     assert a.is_finite()
     np.testing.assert_array_equal(a.joint_pos, b.joint_pos)

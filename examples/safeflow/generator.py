@@ -152,11 +152,15 @@ class SafeFlowGenerator:
         """A new stream begins (flowguard.protocols.start_stream): the next sample starts the prompt clock at 0."""
         self._clock = None
 
-    def _advance_clock(self, embedding: np.ndarray) -> float:
+    def next_clock(self, embedding: np.ndarray) -> float:
+        """The prompt clock (frames) the next sample of ``embedding`` reads: 0 for a new prompt or stream."""
         key = np.asarray(embedding, np.float32).tobytes()
-        frames = self._clock[1] + T_FUT if self._clock is not None and self._clock[0] == key else 0
-        self._clock = (key, frames)
-        return float(frames)
+        return float(self._clock[1] + T_FUT if self._clock is not None and self._clock[0] == key else 0)
+
+    def _advance_clock(self, embedding: np.ndarray) -> float:
+        frames = self.next_clock(embedding)
+        self._clock = (np.asarray(embedding, np.float32).tobytes(), int(frames))
+        return frames
 
     # -- protocol -------------------------------------------------------------------------
     def velocity(self, z: torch.Tensor, u, cond: dict) -> torch.Tensor:
@@ -180,12 +184,13 @@ class SafeFlowGenerator:
     def make_cond(self, history: Segment, embedding: np.ndarray, clock: Optional[float] = None) -> dict:
         """The condition of one sample (batch of 1): history features, text, CFG, executed frames.
 
-        ``clock``: frames since the prompt began, for a clocked checkpoint (``uses_clock``; then
-        required and the last column of ``text``); ignored otherwise."""
+        ``clock``: frames since the prompt began, for a clocked checkpoint (``uses_clock``; the last
+        column of ``text``; default :meth:`next_clock`, what the next sample would read); ignored otherwise."""
         self._check(history, embedding)
         text = torch.tensor(np.asarray(embedding), dtype=torch.float32)[None]
         if self.uses_clock:
-            if clock is None or not np.isfinite(clock) or clock < 0:
+            clock = self.next_clock(embedding) if clock is None else clock
+            if not np.isfinite(clock) or clock < 0:
                 raise InputValidationError(f"this checkpoint reads the prompt clock: give frames >= 0; got {clock!r}")
             text = torch.cat([text, torch.tensor([[float(clock)]])], 1)
         h = history.tail(T_HIST)
