@@ -114,3 +114,11 @@ def test_fidelity_eval_paired_prints_the_difference_and_exits_2_on_a_missing_csv
     assert main(["--set", "dev"]) == 2  # generating needs --out
     (tmp_path / "empty.csv").write_text("")
     assert main(["--paired", str(tmp_path / "empty.csv"), str(tmp_path / "a.csv")]) == 2
+    # several pairs pooled, matched within each pair (the same prompt and seed in both pairs stay two rollouts)
+    _runs({(p, s): int(p == "kick high") for p in prompts for s in range(2)}).to_csv(tmp_path / "a2.csv", index=False)
+    capsys.readouterr()
+    assert main(["--paired", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), str(tmp_path / "a2.csv"),
+                 str(tmp_path / "b.csv")]) == 0
+    out = capsys.readouterr().out  # pair 1: +2 (both s0); pair 2: +1 (kick s0), -1 (squat s1): net +2 of 8
+    assert "8 shared rollouts" in out and "A - B +25.0 points" in out and "3 gained, 1 lost" in out
+    assert main(["--paired", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), str(tmp_path / "a2.csv")]) == 2

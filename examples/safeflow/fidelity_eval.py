@@ -4,7 +4,7 @@
     python -m examples.safeflow.fidelity_eval --set dev --variants reflow --checkpoint /tmp/run/safeflow.pt
     python -m examples.safeflow.fidelity_eval --rescore examples/safeflow/results/fidelity_after.csv --out X.csv
     python -m examples.safeflow.fidelity_eval --set heldout --variants flow reflow --seeds 0 1 2 3 4 --out Y.csv
-    python -m examples.safeflow.fidelity_eval --paired A.csv B.csv [--paired-variants reflow reflow]
+    python -m examples.safeflow.fidelity_eval --paired A.csv B.csv [A2.csv B2.csv ...] [--paired-variants reflow reflow]
 
 ``--rescore CSV [CSV ...]`` generates nothing: it recomputes the signature columns of stored rows (they
 carry every measurement) under the current rules, e.g. earlier v1 results under v2, and summarises the
@@ -13,7 +13,8 @@ CSVs together (e.g. a five-seed flow / reflow run and a one-seed guided run).
 ``--paired A.csv B.csv`` generates nothing either: it compares two runs on the rollouts they share (same prompt and
 seed; ``--paired-variants`` picks each file's variant, default reflow for both) and prints A - B with the rollouts
 gained and lost and a prompt-bootstrap 95 % interval (:func:`examples.safeflow.intervals.paired_difference`), the
-paired numbers of examples/safeflow/README.md.
+paired numbers of examples/safeflow/README.md. Several pairs (A B A2 B2 ...: e.g. one per training seed) are pooled, each
+pair's rollouts kept apart, and the bootstrap resamples the prompts with all their pairs' rollouts.
 
 ``--seeds`` rolls every prompt out once per seed (rows carry ``seed``): one seed moves a prompt's
 verdict as much as its phrasing does, so the summary gives each share with its Wilson 95 % interval
@@ -192,8 +193,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="CSV path (a .md summary is written next to it)")
     ap.add_argument("--rescore", type=Path, nargs="+", default=None, metavar="CSV",
                     help="re-score the rows of earlier CSVs under --rules instead of generating (summarised together)")
-    ap.add_argument("--paired", type=Path, nargs=2, default=None, metavar=("A", "B"),
-                    help="compare two earlier CSVs on their shared rollouts (A - B, prompt bootstrap) instead of generating")
+    ap.add_argument("--paired", type=Path, nargs="+", default=None, metavar="A B",
+                    help="compare two earlier CSVs on their shared rollouts (A - B, prompt bootstrap) instead of "
+                         "generating; several pairs A B A2 B2 ... are pooled")
     ap.add_argument("--paired-variants", nargs=2, default=("reflow", "reflow"), metavar=("VA", "VB"),
                     choices=["flow", "guided", "reflow"], help="the variant read from A and from B (--paired)")
     ap.add_argument("--guidance", nargs="*", default=(), metavar="FIELD=VALUE",
@@ -206,6 +208,9 @@ def main(argv=None) -> int:
         print("error: --out is required (except with --paired)", file=sys.stderr)
         return 2
     if args.paired is not None:
+        if len(args.paired) % 2:
+            print(f"error: --paired takes pairs of CSVs (A B [A2 B2 ...]); got {len(args.paired)}", file=sys.stderr)
+            return 2
         return _print_paired(args.paired, args.paired_variants)
     if args.rescore is not None:
         rows = []
@@ -238,8 +243,9 @@ def _print_paired(paths: Sequence[Path], variants: Sequence[str]) -> int:
 
     from .intervals import paired_difference
 
-    frames = []
-    for path, variant in zip(paths, variants):
+    frames: list = [[], []]
+    for i, path in enumerate(paths):
+        variant = variants[i % 2]
         if not path.is_file():
             print(f"error: no CSV {path}", file=sys.stderr)
             return 2
@@ -252,9 +258,9 @@ def _print_paired(paths: Sequence[Path], variants: Sequence[str]) -> int:
         if missing:
             print(f"error: {path} lacks the columns {sorted(missing)}: not a fidelity_eval CSV", file=sys.stderr)
             return 2
-        frames.append(df[df["variant"] == variant])
+        frames[i % 2].append(df[df["variant"] == variant].assign(pair=i // 2))
     try:
-        r = paired_difference(*frames)
+        r = paired_difference(pd.concat(frames[0]), pd.concat(frames[1]))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -57,9 +57,10 @@ def paired_difference(a: pd.DataFrame, b: pd.DataFrame, n: int = 2000, seed: int
     difference ``diff`` (a - b), the ``gained`` / ``lost`` rollouts (shown by a only / by b only), the
     percentile-bootstrap 95 % interval ``ci`` of the difference resampling *prompts* (a phrasing's
     seeds move together: they share its text), and the shares ``per_action`` (action -> (a, b)).
-    Rollouts present in only one of the two are left out; none in common raises ValueError.
+    Rollouts present in only one of the two are left out; none in common raises ValueError. With a ``pair``
+    column in both (several runs pooled, ``fidelity_eval --paired A B A2 B2 ...``) rows match within a pair.
     """
-    keys = ["prompt", "seed", "action"]
+    keys = ["prompt", "seed", "action"] + (["pair"] if "pair" in a.columns and "pair" in b.columns else [])
     m = a[keys + ["signature"]].merge(b[keys + ["signature"]], on=keys, suffixes=("_a", "_b"))
     if m.empty:
         raise ValueError("the two CSVs share no (prompt, seed) rollout")
