@@ -208,7 +208,7 @@ class SafeFlowGenerator:
 
     def sample(self, history: Segment, embedding: np.ndarray, *, probe=None, seed: Optional[int] = None) -> Segment:
         """The next 8 frames after ``history`` (see the class docstring)."""
-        self._check(history, embedding)
+        self._check(history, embedding)  # first: a rejected input must not advance the prompt clock
         cond = self.make_cond(history, embedding, self._advance_clock(embedding) if self.uses_clock else None)
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         z0 = torch.randn(1, self.model.config["latent_dim"], generator=gen)
