@@ -170,3 +170,27 @@ def test_clock_training_options_fail_closed(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_the_clock_can_start_later_and_refuses_a_bad_start(tmp_path):
+    """``clock_start`` (``fidelity_eval --clock-start``): every prompt's first sample reads it, the next 8 frames more."""
+    torch.manual_seed(0)
+    model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True, clock=True)
+    gen = SafeFlowGenerator(model, "reflow", num_threads=None, clock_start=40)
+    seen = []
+    probe = lambda fn, z, u, cond: seen.append(float(cond["text"][0, -1]))  # noqa: E731
+    e = np.full(384, 1 / np.sqrt(384), np.float32)
+    h = gen.initial_history()
+    for _ in range(2):
+        h = gen.sample(h, e, probe=probe, seed=0).tail(2)
+    gen.start_stream()
+    gen.sample(h, e, probe=probe, seed=0)
+    assert seen == [40.0, 48.0, 40.0]
+    for bad in (-1.0, float("nan"), float("inf"), True, "40"):
+        with pytest.raises(InputValidationError, match="clock_start"):
+            SafeFlowGenerator(model, "reflow", num_threads=None, clock_start=bad)
+    from examples.safeflow.fidelity_eval import main
+
+    for bad in ("-1", "nan"):
+        assert main(["--set", "dev", "--out", str(tmp_path / "x.csv"), "--clock-start", bad]) == 2
+    assert not (tmp_path / "x.csv").exists()

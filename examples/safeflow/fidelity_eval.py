@@ -200,6 +200,8 @@ def main(argv=None) -> int:
                     choices=["flow", "guided", "reflow"], help="the variant read from A and from B (--paired)")
     ap.add_argument("--guidance", nargs="*", default=(), metavar="FIELD=VALUE",
                     help="override GuidanceConfig fields of the checkpoint's teacher (e.g. lam_stab=0.1)")
+    ap.add_argument("--clock-start", type=float, default=None, metavar="FRAMES",
+                    help="a clocked checkpoint's prompt clock at each prompt's first sample (default 0)")
     ap.add_argument("--rules", choices=sorted(RULE_SETS), default=DEFAULT_RULES,
                     help="signature rule set of the 'signature' column (v1: hand-set, earlier results; v2: "
                          "re-derived on real 6 s windows, rule_calibration.py; v3: v2 with the pelvis above the floor)")
@@ -229,6 +231,11 @@ def main(argv=None) -> int:
         from . import checkpoint_guidance
 
         gen_kwargs["guidance"] = checkpoint_guidance(args.checkpoint, dict(kv.split("=", 1) for kv in args.guidance))
+    if args.clock_start is not None:
+        if not (args.clock_start >= 0 and np.isfinite(args.clock_start)):
+            print(f"error: --clock-start must be a finite number of frames >= 0; got {args.clock_start}", file=sys.stderr)
+            return 2
+        gen_kwargs["clock_start"] = args.clock_start
     seeds = args.seeds if args.seeds else args.seed
     rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, seeds,
                     log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs, rules=args.rules)

@@ -117,6 +117,8 @@ class SafeFlowGenerator:
             or ``"reflow"`` (the distilled guided teacher, NFE 1, no CFG).
         num_threads: torch intra-op threads (set once here; None leaves torch's setting).
         guidance: weights of the physics cost (used by ``"guided"``).
+        clock_start: frames the prompt clock of a clocked checkpoint reads at a prompt's first sample
+            (default 0: the action begins with the prompt; examples/safeflow/README.md, seventeenth round).
     """
 
     history_frames = T_HIST
@@ -127,7 +129,7 @@ class SafeFlowGenerator:
 
     def __init__(self, model: SafeFlowModel, variant: str = "reflow", num_threads: Optional[int] = 1,
                  guidance: GuidanceConfig = GuidanceConfig(), nfe: Optional[int] = None,
-                 cfg: Optional[tuple] = None):
+                 cfg: Optional[tuple] = None, clock_start: float = 0.0):
         if variant not in VARIANTS:
             raise InputValidationError(f"variant must be one of {sorted(VARIANTS)}; got {variant!r}")
         if num_threads is not None:
@@ -146,6 +148,10 @@ class SafeFlowGenerator:
         self.guidance = (self.cost, guidance) if guided else None
         self.q_min, self.q_max = joint_limits(self.kin)
         self.uses_clock = bool(model.config.get("clock", False))
+        if isinstance(clock_start, bool) or not isinstance(clock_start, (int, float)) or not np.isfinite(clock_start) \
+                or clock_start < 0:
+            raise InputValidationError(f"clock_start must be a finite number of frames >= 0; got {clock_start!r}")
+        self.clock_start = float(clock_start)
         self._clock: Optional[tuple] = None  # (embedding bytes, frames since that prompt began)
 
     def start_stream(self) -> None:
@@ -153,13 +159,13 @@ class SafeFlowGenerator:
         self._clock = None
 
     def next_clock(self, embedding: np.ndarray) -> float:
-        """The prompt clock (frames) the next sample of ``embedding`` reads: 0 for a new prompt or stream."""
+        """The prompt clock (frames) the next sample of ``embedding`` reads: ``clock_start`` for a new prompt or stream."""
         key = np.asarray(embedding, np.float32).tobytes()
-        return float(self._clock[1] + T_FUT if self._clock is not None and self._clock[0] == key else 0)
+        return float(self._clock[1] + T_FUT if self._clock is not None and self._clock[0] == key else self.clock_start)
 
     def _advance_clock(self, embedding: np.ndarray) -> float:
         frames = self.next_clock(embedding)
-        self._clock = (np.asarray(embedding, np.float32).tobytes(), int(frames))
+        self._clock = (np.asarray(embedding, np.float32).tobytes(), frames)
         return frames
 
     # -- protocol -------------------------------------------------------------------------
