@@ -194,3 +194,14 @@ def test_the_clock_can_start_later_and_refuses_a_bad_start(tmp_path):
     for bad in ("-1", "nan"):
         assert main(["--set", "dev", "--out", str(tmp_path / "x.csv"), "--clock-start", bad]) == 2
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_a_resumed_clocked_checkpoint_refuses_the_critic(tmp_path, capsys):
+    """The clock is read from a resumed checkpoint, so the critic's refusal holds without --clock too."""
+    from examples.safeflow.train import main
+
+    model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True, clock=True)
+    torch.save({"config": model.config, "state_dict": model.state_dict()}, tmp_path / "clocked.pt")
+    with pytest.raises(SystemExit) as exc:
+        main(["--resume", str(tmp_path / "clocked.pt"), "--student-adv", "0.1"])
+    assert exc.value.code == 2 and "clocked" in capsys.readouterr().err

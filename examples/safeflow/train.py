@@ -314,9 +314,8 @@ def main(argv=None) -> int:
     if args.continue_flow and args.fresh_flow:
         print("error: --continue-flow and --fresh-flow exclude each other", file=sys.stderr)
         raise SystemExit(2)
-    if args.clock and (args.legacy or args.student_adv > 0):
-        print("error: --clock needs the AdaLN fields (not --legacy) and no --student-adv (its critic reads the "
-              "embedding alone)", file=sys.stderr)
+    if args.clock and args.legacy:
+        print("error: --clock needs the AdaLN fields (not --legacy)", file=sys.stderr)
         raise SystemExit(2)
     if args.quick:
         args.vae_steps, args.flow_steps, args.reflow_pairs, args.reflow_steps = 300, 300, 512, 200
@@ -351,6 +350,9 @@ def main(argv=None) -> int:
                   file=sys.stderr)
             raise SystemExit(2)
         args.clock = bool(ck["config"].get("clock", False))  # the resumed fields read the clock or do not
+    if args.clock and args.student_adv > 0:  # a clocked run, new or resumed
+        print("error: --student-adv cannot train a clocked student (its critic reads the embedding alone)", file=sys.stderr)
+        raise SystemExit(2)
     kin = G1Kinematics()
     clips = load_clips(args.motions or default_motions_dir(), kin)
     if args.mirror:
