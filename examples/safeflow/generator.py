@@ -163,11 +163,6 @@ class SafeFlowGenerator:
         key = np.asarray(embedding, np.float32).tobytes()
         return float(self._clock[1] + T_FUT if self._clock is not None and self._clock[0] == key else self.clock_start)
 
-    def _advance_clock(self, embedding: np.ndarray) -> float:
-        frames = self.next_clock(embedding)
-        self._clock = (np.asarray(embedding, np.float32).tobytes(), frames)
-        return frames
-
     # -- protocol -------------------------------------------------------------------------
     def velocity(self, z: torch.Tensor, u, cond: dict) -> torch.Tensor:
         """Unguided (CFG-combined) velocity v(z, u | cond), (B, 64); differentiable in z.
@@ -214,8 +209,9 @@ class SafeFlowGenerator:
 
     def sample(self, history: Segment, embedding: np.ndarray, *, probe=None, seed: Optional[int] = None) -> Segment:
         """The next 8 frames after ``history`` (see the class docstring)."""
-        self._check(history, embedding)  # first: a rejected input must not advance the prompt clock
-        cond = self.make_cond(history, embedding, self._advance_clock(embedding) if self.uses_clock else None)
+        cond = self.make_cond(history, embedding)  # checks the input and reads next_clock
+        if self.uses_clock:  # only once the input passed: a rejected sample does not advance the clock
+            self._clock = (np.asarray(embedding, np.float32).tobytes(), self.next_clock(embedding))
         gen = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         z0 = torch.randn(1, self.model.config["latent_dim"], generator=gen)
         z = integrate(self.model, self.net, z0, cond, self.nfe, self.guidance, probe, self.velocity)
