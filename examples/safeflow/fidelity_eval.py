@@ -231,11 +231,16 @@ def main(argv=None) -> int:
         from . import checkpoint_guidance
 
         gen_kwargs["guidance"] = checkpoint_guidance(args.checkpoint, dict(kv.split("=", 1) for kv in args.guidance))
-    if args.clock_start is not None:
-        if not (args.clock_start >= 0 and np.isfinite(args.clock_start)):
-            print(f"error: --clock-start must be a finite number of frames >= 0; got {args.clock_start}", file=sys.stderr)
+    if args.clock_start is not None:  # checked here, before the classifier is fitted and the models load
+        from flowguard.errors import InputValidationError
+
+        from .generator import checked_clock_start
+
+        try:
+            gen_kwargs["clock_start"] = checked_clock_start(args.clock_start)
+        except InputValidationError as e:
+            print(f"error: --clock-start: {e}", file=sys.stderr)
             return 2
-        gen_kwargs["clock_start"] = args.clock_start
     seeds = args.seeds if args.seeds else args.seed
     rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, seeds,
                     log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs, rules=args.rules)

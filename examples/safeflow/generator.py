@@ -99,6 +99,13 @@ def integrate(model: SafeFlowModel, net: nn.Module, z0, cond, nfe, guidance=None
     return z
 
 
+def checked_clock_start(frames) -> float:
+    """``frames`` as a prompt clock's start (a finite number >= 0), else InputValidationError."""
+    if isinstance(frames, bool) or not isinstance(frames, (int, float)) or not np.isfinite(frames) or frames < 0:
+        raise InputValidationError(f"clock_start must be a finite number of frames >= 0; got {frames!r}")
+    return float(frames)
+
+
 class SafeFlowGenerator:
     """Streaming text-to-motion generator for the G1 (implements flowguard's MotionGenerator).
 
@@ -148,10 +155,7 @@ class SafeFlowGenerator:
         self.guidance = (self.cost, guidance) if guided else None
         self.q_min, self.q_max = joint_limits(self.kin)
         self.uses_clock = bool(model.config.get("clock", False))
-        if isinstance(clock_start, bool) or not isinstance(clock_start, (int, float)) or not np.isfinite(clock_start) \
-                or clock_start < 0:
-            raise InputValidationError(f"clock_start must be a finite number of frames >= 0; got {clock_start!r}")
-        self.clock_start = float(clock_start)
+        self.clock_start = checked_clock_start(clock_start)
         self._clock: Optional[tuple] = None  # (embedding bytes, frames since that prompt began)
 
     def start_stream(self) -> None:
