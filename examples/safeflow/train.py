@@ -691,7 +691,7 @@ def main(argv=None) -> int:
         still = None
         if args.still_weight > 0:
             if draws.get("still") is None or len(draws["still"]) != len(pairs["z0"]):
-                draws["still"] = torch.cdist(pairs["text"][:, :stand_emb.shape[1]], stand_emb).min(1).values < 1e-5
+                draws["still"] = torch.cdist(model.reflow.split_condition(pairs["text"])[0], stand_emb).min(1).values < 1e-5
                 log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
             still = draws["still"][i]
         decoded = (args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0 or args.student_skate > 0
