@@ -38,6 +38,39 @@ def repeat_rows(cond: dict, k: int) -> dict:
     return {key: v.repeat_interleave(k, 0) for key, v in cond.items()}
 
 
+def flow_loss(net, z1, hist, text, text_mask=None, hist_mask=None, still=None, still_weight: float = 0.0,
+              decoder=None) -> torch.Tensor:
+    """The rectified-flow loss of the velocity field ``net`` on data latents ``z1`` (B, D): noise z0 ~ N(0, I)
+    and times u ~ U[0, 1) are drawn (in that order), and v(z_u, u) is regressed on z1 - z0 at
+    z_u = u z1 + (1 - u) z0. ``text_mask`` / ``hist_mask`` (B,) bool: False = the null text / history (CFG).
+
+    With ``still`` (B,) bool (the rows commanded "stand", text and history kept), ``still_weight`` > 0 and
+    ``decoder`` (a SafeFlowModel), those rows' straight-path end point z_u + (1 - u) v also pays
+    :func:`root_motion` of its decoded frames, scaled by the rows' share of the batch (the student's still
+    loss, :func:`reflow_loss`, on the teacher): "stand" is a root at rest from whatever history the rows
+    carry, the rollout pool's drifted ones included, where the data alone leaves a small per-step bias that
+    integrates into drift over a long stand.
+    """
+    B = z1.shape[0]
+    z0 = torch.randn_like(z1)
+    u = torch.rand(B)
+    zu = u[:, None] * z1 + (1 - u[:, None]) * z0
+    v = net(zu, u, hist, text, text_mask, hist_mask)
+    loss = ((v - (z1 - z0)) ** 2).mean()
+    if still_weight > 0 and still is not None and bool(still.any()):
+        if decoder is None:
+            raise ValueError("the still term decodes the end point: pass the decoder")
+        z_hat = zu[still] + (1 - u[still, None]) * v[still]
+        loss = loss + still_weight * root_motion(decoder, hist[still], z_hat).mean() * still.float().mean()
+    return loss
+
+
+def commanded_stand(net, text: torch.Tensor, stand_embeddings: torch.Tensor) -> torch.Tensor:
+    """(B,) bool: the condition rows ``text`` (the embedding, with a clocked field's clock after it) whose
+    prompt is one of ``stand_embeddings`` (S, 384), the prompts the stand windows carry."""
+    return torch.cdist(net.split_condition(text)[0], stand_embeddings).min(1).values < 1e-5
+
+
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
                 feat_weight=None, still_mask=None, still_weight: float = 0.0, cost=None, cost_cond=None,
                 cost_weight: float = 0.0, skate=None, skate_weight: float = 0.0, adversary=None,

@@ -29,8 +29,8 @@ from .fk import G1Kinematics
 from .flow import FlowEnsemble, condition_row
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
-from .reflow import (hard_pair_weights, least_skating, pair_disagreement, pair_skate, reflow_loss, repeat_rows,
-                     rollout_conditions, screen_pairs, teacher_pairs)
+from .reflow import (commanded_stand, flow_loss, hard_pair_weights, least_skating, pair_disagreement, pair_skate,
+                     reflow_loss, repeat_rows, rollout_conditions, screen_pairs, teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts, vae_rollout_windows
 from .text_keys import KEYS, PARAPHRASES, keep_unchanged_keys, key_table, with_keys
 from .vae import vae_loss
@@ -277,6 +277,10 @@ def main(argv=None) -> int:
                          "prompted action began (data.Windows.clock, up to data.CLOCK_CAP), so a one-shot action "
                          "can tell it has been done")
     ap.add_argument("--flow-lr", type=float, default=5e-4, help="flow: peak learning rate (one-cycle)")
+    ap.add_argument("--flow-still-weight", type=float, default=0.0,
+                    help="flow: the rows commanded \"stand\" (text kept, data and rollout-pool rows alike) also pay "
+                         "the root motion of their decoded straight-path end point, as the student's --still-weight "
+                         "(0: the shipped recipe)")
     ap.add_argument("--rollout-start", type=float, default=0.5,
                     help="flow: fraction of the flow steps after which rollout rows enter the batches")
     ap.add_argument("--dec-weight", type=float, default=1.0,
@@ -290,10 +294,11 @@ def main(argv=None) -> int:
     ap.add_argument("--hard-refresh", type=int, default=250,
                     help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
-    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0
+    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.flow_still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0
                                       and args.student_adv >= 0 and args.adv_lr > 0 and args.student_dmd >= 0
                                       and args.dmd_lr > 0 and args.dmd_fake_steps >= 1):
-        print("error: --dagger-rounds must be >= 1, --still-weight, --student-cost, --student-skate, --student-adv and "
+        print("error: --dagger-rounds must be >= 1, --still-weight, --flow-still-weight, --student-cost, --student-skate, "
+              "--student-adv and "
               "--student-dmd >= 0, --adv-lr and --dmd-lr > 0, --dmd-fake-steps >= 1", file=sys.stderr)
         raise SystemExit(2)
     if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
@@ -431,6 +436,12 @@ def main(argv=None) -> int:
     clock_tr = clock_all[torch.from_numpy(tr)] if args.clock else None
     clock_va = clock_all[torch.from_numpy(~tr)] if args.clock else None
 
+    # the prompts the stand windows carry (--flow-still-weight, --still-weight: their embeddings; the student's
+    # stand rollouts)
+    stand_ids = np.unique(win.prompt_ids[win.stand])
+    stand_ids = stand_ids[stand_ids >= 0]
+    stand_emb = emb[torch.from_numpy(stand_ids)]
+
     def condition(text: torch.Tensor, clocks: torch.Tensor | None, rows) -> torch.Tensor:
         """Condition rows of prompt embeddings ``text`` for the windows ``rows`` of ``clocks``."""
         return condition_row(text, None if clocks is None else clocks[rows])
@@ -513,12 +524,9 @@ def main(argv=None) -> int:
                 log(f"{name} {step}: loss {np.mean(hl[-100:]):.4f} val {vl[-1][1]:.4f}")
         curves[name] = (hl, vl)
 
-    def rf_loss(net, z1, hist, text, mask, hist_mask=None):
-        B = z1.shape[0]
-        z0 = torch.randn_like(z1)
-        u = torch.rand(B)
-        zu = u[:, None] * z1 + (1 - u[:, None]) * z0
-        return ((net(zu, u, hist, text, mask, hist_mask) - (z1 - z0)) ** 2).mean()
+    def rf_loss(net, z1, hist, text, mask, hist_mask=None, still=None):
+        return flow_loss(net, z1, hist, text, mask, hist_mask, still=still, still_weight=args.flow_still_weight,
+                         decoder=model)
 
     vgen = torch.Generator().manual_seed(1)
     vidx = torch.randint(len(zn_va), (1024,), generator=vgen)
@@ -550,7 +558,8 @@ def main(argv=None) -> int:
         if n_roll:
             hmask[-n_roll:] = True
         rollout_state["step"] += 1
-        return rf_loss(model.flow, z1, w[:, :2], text, mask, hmask)
+        still = commanded_stand(model.flow, text, stand_emb) & mask & hmask if args.flow_still_weight > 0 else None
+        return rf_loss(model.flow, z1, w[:, :2], text, mask, hmask, still)
 
     rollout_state = {"step": 0, "pool": None}
     pool = None
@@ -661,10 +670,6 @@ def main(argv=None) -> int:
         matcher = DistributionMatcher(model.flow, start, cfg=tuple(args.cfg), lr=args.dmd_lr,
                                       fake_steps=args.dmd_fake_steps)
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
-    # the prompts the stand windows carry (--still-weight: their embeddings; the student's stand rollouts)
-    stand_ids = np.unique(win.prompt_ids[win.stand])
-    stand_ids = stand_ids[stand_ids >= 0]
-    stand_emb = emb[torch.from_numpy(stand_ids)]
 
     def reflow_batch():
         if args.hard_pairs > 0:
@@ -691,7 +696,7 @@ def main(argv=None) -> int:
         still = None
         if args.still_weight > 0:
             if draws.get("still") is None or len(draws["still"]) != len(pairs["z0"]):
-                draws["still"] = torch.cdist(model.reflow.split_condition(pairs["text"])[0], stand_emb).min(1).values < 1e-5
+                draws["still"] = commanded_stand(model.reflow, pairs["text"], stand_emb)
                 log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
             still = draws["still"][i]
         decoded = (args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0 or args.student_skate > 0
@@ -765,7 +770,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "flow_still_weight", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
