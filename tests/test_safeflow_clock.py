@@ -156,10 +156,29 @@ def test_rollout_pool_rows_carry_the_clock_of_the_window_they_train_on(kin):
         torch.testing.assert_close(windows[depth == d, 2:], fn[last[depth == d], 2:])
 
 
-@pytest.mark.parametrize("argv", [["--clock", "--legacy"], ["--clock", "--student-adv", "0.1"], ["--clock", "--resume"]])
+def test_a_lagged_clock_reads_each_row_up_to_max_lag_frames_late_and_nothing_else():
+    from examples.safeflow.flow import with_clock_lag
+
+    torch.manual_seed(0)
+    rows = condition_row(torch.randn(4000, 384), torch.arange(4000.0) % 200)
+    got = with_clock_lag(rows, 40, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(got[:, :384], rows[:, :384])  # the embeddings untouched
+    lag = got[:, -1] - rows[:, -1]
+    assert torch.equal(lag, lag.round()) and lag.min() == 0 and lag.max() == 40  # whole frames, both ends reached
+    counts = torch.bincount(lag.long(), minlength=41).float()
+    assert counts.min() > 0.5 * counts.mean()  # uniform over the 41 lags (~98 each)
+    assert abs(float(lag.mean()) - 20.0) < 1.0
+    assert torch.equal(rows[:, -1], torch.arange(4000.0) % 200)  # the input is not modified in place
+    assert with_clock_lag(rows, 0, torch.Generator()) is rows  # 0: no lag, no draw
+    again = with_clock_lag(rows, 40, torch.Generator().manual_seed(3))
+    assert torch.equal(again, got)  # its own stream: the same generator seed, the same lags
+
+
+@pytest.mark.parametrize("argv", [["--clock", "--legacy"], ["--clock", "--student-adv", "0.1"], ["--clock", "--resume"],
+                                  ["--clock-lag", "8"], ["--clock", "--clock-lag", "-1"]])
 def test_clock_training_options_fail_closed(argv, capsys):
-    """The clock conditions AdaLN blocks, the critic reads embeddings alone, and a resumed field that
-    was trained without the clock cannot read one (a fresh flow can)."""
+    """The clock conditions AdaLN blocks, the critic reads embeddings alone, a resumed field that
+    was trained without the clock cannot read one (a fresh flow can), and a clock lag needs a clock."""
     from examples.safeflow import CHECKPOINT
     from examples.safeflow.train import main
 

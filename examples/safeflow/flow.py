@@ -217,6 +217,19 @@ def condition_row(embedding: torch.Tensor, clock: torch.Tensor | None) -> torch.
     return torch.cat([embedding, clock.to(embedding.dtype)[:, None]], 1)
 
 
+def with_clock_lag(rows: torch.Tensor, max_lag: int, generator: torch.Generator) -> torch.Tensor:
+    """Condition rows of a clocked field (B, 384 + 1) with each clock read late: plus a whole number of
+    frames drawn uniformly from [0, ``max_lag``] (from ``generator``, so no other stream moves). A field
+    trained on them meets a history that lags its clock (a slow onset it has not started yet) as data
+    rather than as a state no window has: the action can still begin a little later. ``max_lag`` 0: the
+    rows as they are."""
+    if max_lag <= 0:
+        return rows
+    out = rows.clone()
+    out[:, -1] += torch.randint(0, int(max_lag) + 1, (len(rows),), generator=generator).to(rows.dtype)
+    return out
+
+
 def cfg_scale(u, start: torch.Tensor, end: torch.Tensor):
     """CFG scale decaying linearly from ``start`` (u = 0) to ``end`` (u = 1)."""
     return start + (end - start) * u

@@ -26,7 +26,7 @@ from .distribution_matching import DistributionMatcher
 from .ensemble import storage_state_dict
 from .features import decode, euler_zyx_to_matrix
 from .fk import G1Kinematics
-from .flow import FlowEnsemble, condition_row
+from .flow import FlowEnsemble, condition_row, with_clock_lag
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
 from .reflow import (commanded_stand, flow_loss, hard_pair_weights, least_skating, pair_disagreement, pair_skate,
@@ -277,6 +277,10 @@ def main(argv=None) -> int:
                          "prompted action began (data.Windows.clock, up to data.CLOCK_CAP), so a one-shot action "
                          "can tell it has been done")
     ap.add_argument("--flow-lr", type=float, default=5e-4, help="flow: peak learning rate (one-cycle)")
+    ap.add_argument("--clock-lag", type=int, default=0, metavar="FRAMES",
+                    help="a clocked field's training rows read their clock up to FRAMES late (uniform whole frames, "
+                         "flow.with_clock_lag): a slow onset the field has not begun by its clip time can still begin "
+                         "(0: the clip's clock, the --clock recipe)")
     ap.add_argument("--flow-still-weight", type=float, default=0.0,
                     help="flow: the rows commanded \"stand\" (text kept, data and rollout-pool rows alike) also pay "
                          "the root motion of their decoded straight-path end point, as the student's --still-weight "
@@ -355,6 +359,10 @@ def main(argv=None) -> int:
                   file=sys.stderr)
             raise SystemExit(2)
         args.clock = bool(ck["config"].get("clock", False))  # the resumed fields read the clock or do not
+    if args.clock_lag < 0 or (args.clock_lag > 0 and not args.clock):
+        print("error: --clock-lag must be >= 0 and needs a clocked field (--clock, or a resumed clocked checkpoint)",
+              file=sys.stderr)
+        raise SystemExit(2)
     if args.clock and args.student_adv > 0:  # a clocked run, new or resumed
         print("error: --student-adv cannot train a clocked student (its critic reads the embedding alone)", file=sys.stderr)
         raise SystemExit(2)
@@ -552,6 +560,8 @@ def main(argv=None) -> int:
             rw, rt = rollout_state["pool"]
             j = torch.randint(len(rw), (n_roll,))
             w[-n_roll:], text[-n_roll:] = rw[j], rt[j]
+        if args.clock_lag > 0:
+            text = with_clock_lag(text, args.clock_lag, lag_stream)
         with torch.no_grad():
             z1 = (vae.encode(w)[0] - model.z_mean) / model.z_std
         hmask = torch.rand(args.batch) > args.hist_drop
@@ -562,6 +572,7 @@ def main(argv=None) -> int:
         return rf_loss(model.flow, z1, w[:, :2], text, mask, hmask, still)
 
     rollout_state = {"step": 0, "pool": None}
+    lag_stream = torch.Generator().manual_seed(args.seed + 13)  # --clock-lag: its own draws
     pool = None
     if args.rollout_share > 0 and args.flow_steps > 0:
         pool = RolloutPool(model, kin, fn, win.prompt_ids, emb, train_chains, win.weight, fps=50.0,
@@ -770,7 +781,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "flow_still_weight", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "flow_still_weight", "clock_lag", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
