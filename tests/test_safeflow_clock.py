@@ -224,3 +224,40 @@ def test_a_resumed_clocked_checkpoint_refuses_the_critic(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--resume", str(tmp_path / "clocked.pt"), "--student-adv", "0.1"])
     assert exc.value.code == 2 and "clocked" in capsys.readouterr().err
+
+
+def test_a_resumed_unclocked_model_gains_a_clock_that_starts_as_no_clock():
+    """``--clock --continue-flow`` on an unclocked checkpoint (train.with_clock_input): the same velocities for
+    every clock until the clock input trains, every resumed weight kept, and the clock MLP trainable."""
+    from examples.safeflow.train import with_clock_input
+
+    torch.manual_seed(0)
+    plain = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True)
+    with torch.no_grad():  # a "trained" model: no zero-started output layer left
+        for p in plain.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    ck = {"config": plain.config, "state_dict": plain.state_dict()}
+    clocked = with_clock_input(ck)
+    assert clocked.config["clock"] and clocked.flow.clock_mlp is not None
+    for k, v in plain.state_dict().items():
+        assert torch.equal(clocked.state_dict()[k], v)
+    z, u, hist = torch.randn(5, 64), torch.rand(5), torch.randn(5, 2, 56)
+    text = torch.randn(5, 384)
+    with torch.no_grad():
+        want = plain.flow(z, u, hist, text)
+        for c in (0.0, 40.0, 500.0):
+            got = clocked.flow(z, u, hist, condition_row(text, torch.full((5,), c)))
+            torch.testing.assert_close(got, want)
+    assert all(p.requires_grad for p in clocked.flow.clock_mlp.parameters())
+    # one gradient step on the clock input alone: the field now reads the clock
+    opt = torch.optim.SGD(clocked.flow.clock_mlp.parameters(), 1.0)
+    out = clocked.flow(z, u, hist, condition_row(text, torch.full((5,), 40.0)))
+    (out - 1.0).pow(2).mean().backward()
+    opt.step()
+    with torch.no_grad():
+        a = clocked.flow(z, u, hist, condition_row(text, torch.full((5,), 0.0)))
+        b = clocked.flow(z, u, hist, condition_row(text, torch.full((5,), 100.0)))
+    assert not torch.allclose(a, b)
+    bad = {"config": plain.config, "state_dict": {k: v for k, v in plain.state_dict().items() if "vae" not in k}}
+    with pytest.raises(SystemExit, match="does not match"):
+        with_clock_input(bad)

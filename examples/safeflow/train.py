@@ -50,6 +50,18 @@ def _pick_prompts(pid: np.ndarray, rng) -> np.ndarray:
     return pid[np.arange(len(pid)), (rng.random(len(pid)) * n).astype(int)]
 
 
+def with_clock_input(ck: dict) -> SafeFlowModel:
+    """The unclocked checkpoint ``ck`` (``config``, ``state_dict``) as a clocked model: every resumed weight,
+    plus each field's clock MLP, whose last layer starts at zero, so the fields compute what they did until the
+    clock input is trained (``--clock --continue-flow``)."""
+    model = SafeFlowModel(**{**ck["config"], "clock": True})
+    missing, unexpected = model.load_state_dict(ck["state_dict"], strict=False)
+    if unexpected or any(".clock_mlp." not in k for k in missing):
+        raise SystemExit(f"--clock --continue-flow: the checkpoint does not match its config "
+                         f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+    return model
+
+
 def _boost_factors(items, known: set) -> dict:
     """``ACTION=FACTOR`` strings -> {action: factor}; a malformed item, an action the data does
     not have or a factor <= 0 exits 2 with one line (a typo would otherwise boost nothing)."""
@@ -353,10 +365,13 @@ def main(argv=None) -> int:
         raise SystemExit(2)
     if ck is not None and not args.mirror and ck.get("recipe", {}).get("mirror", False):
         args.mirror = True  # the resumed VAE, flow and prompt bank were trained on the mirrored data
-    if ck is not None and not args.fresh_flow:
+    # --clock on a resumed unclocked field: a new field (--fresh-flow), or the resumed one given a clock input that
+    # starts at zero and trained on (--continue-flow); a resumed field alone cannot read a clock it never learnt
+    add_clock = bool(ck is not None and args.clock and args.continue_flow and not ck["config"].get("clock", False))
+    if ck is not None and not args.fresh_flow and not add_clock:
         if args.clock and not ck["config"].get("clock", False):
-            print("error: --clock trains new fields: with --resume, add --fresh-flow (the resumed fields read no clock)",
-                  file=sys.stderr)
+            print("error: --clock trains new fields: with --resume, add --fresh-flow, or --continue-flow to give the "
+                  "resumed field a clock (the resumed fields read no clock)", file=sys.stderr)
             raise SystemExit(2)
         args.clock = bool(ck["config"].get("clock", False))  # the resumed fields read the clock or do not
     if args.clock_lag < 0 or (args.clock_lag > 0 and not args.clock):
@@ -404,6 +419,9 @@ def main(argv=None) -> int:
                 for name in ("text_bank", "key_bank", "key_value"):  # the prompt bank and its retrieval keys
                     if getattr(net, name) is not None:
                         getattr(net, name).copy_(getattr(old.flow, name))
+        elif add_clock:
+            model = with_clock_input(ck)
+            log("the resumed fields read the prompt clock from now on (a zero-started clock input)")
         else:
             model = SafeFlowModel(**ck["config"])
             model.load_state_dict(ck["state_dict"])
