@@ -128,3 +128,32 @@ def test_a_bad_flow_still_weight_exits_2_with_one_line(value, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--flow-still-weight", value])
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("share, want", [(0.0, 0), (1.0, 3)])
+def test_dagger_rollouts_start_from_the_nominal_pose_at_the_asked_share(monkeypatch, share, want):
+    """reflow.rollout_conditions(nominal_share=): the rollouts' start histories (train.py --nominal-start-share)."""
+    import numpy as np
+
+    from examples.safeflow import rollout
+    from examples.safeflow.generator import SafeFlowModel
+    from examples.safeflow.reflow import rollout_conditions
+
+    starts = []
+    real = rollout.stream
+
+    def recording(gen, e, frames, seed=0, history=None, latencies=None):
+        starts.append(None if history is None else history.joint_pos.copy())
+        return real(gen, e, frames, seed=seed, history=history)
+
+    monkeypatch.setattr(rollout, "stream", recording)
+    torch.manual_seed(0)
+    model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True)
+    emb = np.full((2, 384), 1 / np.sqrt(384), np.float32)
+    rc = rollout_conditions(model, emb, 3 * 2, frames=24, seed=0, cfg=(1.0, 1.0), nominal_share=share)
+    assert len(rc["hist"]) == 6 and len(starts) == 3  # two cuts per 24-frame rollout
+    from examples.safeflow.generator import SafeFlowGenerator
+
+    nominal = SafeFlowGenerator(model, "reflow", num_threads=None).nominal_history().joint_pos
+    assert sum(s is not None and np.array_equal(s, nominal) for s in starts) == want
+    assert sum(s is None for s in starts) == 3 - want

@@ -195,7 +195,8 @@ def hard_pair_weights(err: torch.Tensor, share: float) -> torch.Tensor:
 
 
 def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, frames: int = 400,
-                       seed: int = 0, weights: np.ndarray | None = None, cfg: tuple = (5.0, 3.0)) -> dict:
+                       seed: int = 0, weights: np.ndarray | None = None, cfg: tuple = (5.0, 3.0),
+                       nominal_share: float = 0.0) -> dict:
     """Teacher conditions from closed-loop rollouts of ``model``'s current reflow student.
 
     Dataset windows almost never self-collide, so pairs drawn only from them teach the student
@@ -204,7 +205,9 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
     collision barrier acts. ``embeddings`` (P, 384) are training prompts; returns ``n`` rows in
     the layout of :func:`teacher_pairs`'s ``cond`` with the teacher's CFG ``cfg`` (start, end). ``weights``
     (P,) are the prompts' sampling probabilities (default uniform). A clocked model's rows carry the
-    rollout's own clock (frames since its start at each cut).
+    rollout's own clock (frames since its start at each cut). ``nominal_share``: the share of rollouts that
+    start from the nominal pose (``SafeFlowGenerator.nominal_history``, where flowguard's stand fallback
+    ends and the next prompt begins) rather than the data's standing pose, drawn from a stream of its own.
     """
     from flowguard.protocols import Segment
 
@@ -213,10 +216,12 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
 
     gen = SafeFlowGenerator(model, "reflow", num_threads=None)
     rng = np.random.default_rng(seed)
+    starts = np.random.default_rng(seed + 17)  # --nominal-start-share: every other draw as without it
     rows = []
     while len(rows) < n:
         e = embeddings[rng.choice(len(embeddings), p=weights)]
-        seg = stream(gen, e, frames, seed=int(rng.integers(1 << 30)))
+        start = gen.nominal_history() if nominal_share > 0 and starts.random() < nominal_share else None
+        seg = stream(gen, e, frames, seed=int(rng.integers(1 << 30)), history=start)
         for s in range(2, frames - 8, 8):
             h = Segment(seg.joint_pos[s - 2:s], seg.root_pos[s - 2:s], seg.root_quat_wxyz[s - 2:s], seg.fps)
             rows.append(gen.make_cond(h, e, clock=float(s - 2)))

@@ -232,6 +232,9 @@ def main(argv=None) -> int:
     ap.add_argument("--teacher-cache", type=Path, default=None,
                     help="npz of the data teacher pairs: read when it matches this run's pair settings, else "
                          "written (saves the guided teacher's ~6 min per run)")
+    ap.add_argument("--nominal-start-share", type=float, default=0.0,
+                    help="share of the student's DAgger rollouts that start from the nominal pose (where the stand "
+                         "fallback ends) instead of the data's standing pose (0: the shipped recipe)")
     ap.add_argument("--stand-rollout-share", type=float, default=0.3,
                     help="share of the student rollouts commanded with a stand prompt")
     ap.add_argument("--student-frames", type=int, default=500, help="frames per student rollout")
@@ -374,6 +377,9 @@ def main(argv=None) -> int:
                   "resumed field a clock (the resumed fields read no clock)", file=sys.stderr)
             raise SystemExit(2)
         args.clock = bool(ck["config"].get("clock", False))  # the resumed fields read the clock or do not
+    if not 0 <= args.nominal_start_share <= 1:
+        print("error: --nominal-start-share must be in [0, 1]", file=sys.stderr)
+        raise SystemExit(2)
     if args.clock_lag < 0 or (args.clock_lag > 0 and not args.clock):
         print("error: --clock-lag must be >= 0 and needs a clocked field (--clock, or a resumed clocked checkpoint)",
               file=sys.stderr)
@@ -771,7 +777,8 @@ def main(argv=None) -> int:
             model.eval()
             # round 0 keeps the seeds of the single-round recipe, so --dagger-rounds 1 is that recipe
             rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames,
-                                    seed=student_seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum())
+                                    seed=student_seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum(),
+                                    nominal_share=args.nominal_start_share)
             rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
             rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=student_seed + 1 + 1000 * r, log=log,
                                      guided=not args.unguided_teacher)
@@ -799,7 +806,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "flow_still_weight", "clock_lag", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "flow_still_weight", "clock_lag", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
