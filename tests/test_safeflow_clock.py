@@ -176,16 +176,16 @@ def test_a_lagged_clock_reads_each_row_up_to_max_lag_frames_late_and_nothing_els
 
 @pytest.mark.parametrize("argv", [["--clock", "--legacy"], ["--clock", "--student-adv", "0.1"], ["--clock", "--resume"],
                                   ["--clock-lag", "8"], ["--clock", "--clock-lag", "-1"]])
-def test_clock_training_options_fail_closed(argv, capsys):
+def test_clock_training_options_fail_closed(argv, capsys, tmp_path):
     """The clock conditions AdaLN blocks, the critic reads embeddings alone, a resumed field that
-    was trained without the clock cannot read one (a fresh flow can), and a clock lag needs a clock."""
-    from examples.safeflow import CHECKPOINT
+    was trained without the clock cannot read one without training it (--fresh-flow or --continue-flow),
+    and a clock lag needs a clock."""
     from examples.safeflow.train import main
 
-    if argv[-1] == "--resume":
-        if not CHECKPOINT.exists():
-            pytest.skip(f"no shipped checkpoint at {CHECKPOINT}")
-        argv = argv + [str(CHECKPOINT)]
+    if argv[-1] == "--resume":  # an unclocked checkpoint (the shipped one reads the clock since the eighteenth round)
+        model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True)
+        torch.save({"config": model.config, "state_dict": model.state_dict()}, tmp_path / "plain.pt")
+        argv = argv + [str(tmp_path / "plain.pt")]
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
@@ -261,3 +261,22 @@ def test_a_resumed_unclocked_model_gains_a_clock_that_starts_as_no_clock():
     bad = {"config": plain.config, "state_dict": {k: v for k, v in plain.state_dict().items() if "vae" not in k}}
     with pytest.raises(SystemExit, match="does not match"):
         with_clock_input(bad)
+
+
+def test_a_clock_state_carries_one_stream_across_generators():
+    """clock_state / restore_clock (student_gap.mixed_stream: teacher and student segments in one stream)."""
+    torch.manual_seed(0)
+    model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True, clock=True)
+    a = SafeFlowGenerator(model, "reflow", num_threads=None)
+    b = SafeFlowGenerator(model, "flow", num_threads=None)
+    e = np.full(384, 1 / np.sqrt(384), np.float32)
+    h = a.initial_history()
+    for _ in range(3):
+        h = a.sample(h, e, seed=0).tail(2)
+    assert a.next_clock(e) == 24.0 and b.next_clock(e) == 0.0
+    b.restore_clock(a.clock_state())
+    assert b.next_clock(e) == 24.0
+    b.sample(h, e, seed=0)
+    assert b.next_clock(e) == 32.0 and a.next_clock(e) == 24.0  # a state is a copy, not a shared counter
+    b.restore_clock(None)
+    assert b.next_clock(e) == 0.0

@@ -162,6 +162,15 @@ class SafeFlowGenerator:
         """A new stream begins (flowguard.protocols.start_stream): the next sample starts the prompt clock at 0."""
         self._clock = None
 
+    def clock_state(self) -> Optional[tuple]:
+        """The prompt clock's state, opaque: give it to :meth:`restore_clock` of this generator or of another one of
+        the same checkpoint to go on with one stream (a stream whose segments come from several generators)."""
+        return self._clock
+
+    def restore_clock(self, state: Optional[tuple]) -> None:
+        """Set the prompt clock to a :meth:`clock_state` (None: a new stream, as :meth:`start_stream`)."""
+        self._clock = state
+
     def next_clock(self, embedding: np.ndarray) -> float:
         """The prompt clock (frames) the next sample of ``embedding`` reads: ``clock_start`` for a new prompt or stream."""
         key = np.asarray(embedding, np.float32).tobytes()

@@ -35,13 +35,18 @@ def mixed_stream(teacher, student, embedding: np.ndarray, segments: int, seed: i
     from .rollout import segment_seed
 
     hist, parts, gaps = student.initial_history(), [], []
+    student.start_stream()
+    clock = student.clock_state()  # one prompt clock for the stream, whichever model makes a segment (a clocked checkpoint)
     for k in range(segments):
         gen = teacher if schedule(k) == "T" else student
         noise = segment_seed(seed, k)
+        gen.restore_clock(clock)
         seg = gen.sample(hist, embedding, seed=noise)
-        if shadow:
+        if shadow:  # the teacher's segment from the same state, noise and clock
+            teacher.restore_clock(clock)
             alt = teacher.sample(hist, embedding, seed=noise)
             gaps.append((seg.root_pos[-1, 2] - hist.root_pos[-1, 2], alt.root_pos[-1, 2] - hist.root_pos[-1, 2]))
+        clock = gen.clock_state()  # advanced once from the state before the segment (the shadow read the same)
         parts.append(seg)
         hist = seg.tail(student.history_frames)
     return Segment.concat(parts), np.array(gaps, float).reshape(-1, 2)
