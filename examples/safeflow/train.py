@@ -313,12 +313,11 @@ def main(argv=None) -> int:
     ap.add_argument("--hard-refresh", type=int, default=250,
                     help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
-    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.flow_still_weight >= 0 and args.student_cost >= 0 and args.student_skate >= 0
-                                      and args.student_adv >= 0 and args.adv_lr > 0 and args.student_dmd >= 0
-                                      and args.dmd_lr > 0 and args.dmd_fake_steps >= 1):
+    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.flow_still_weight >= 0 and args.student_cost >= 0
+                                      and args.student_skate >= 0 and args.student_adv >= 0 and args.adv_lr > 0
+                                      and args.student_dmd >= 0 and args.dmd_lr > 0 and args.dmd_fake_steps >= 1):
         print("error: --dagger-rounds must be >= 1, --still-weight, --flow-still-weight, --student-cost, --student-skate, "
-              "--student-adv and "
-              "--student-dmd >= 0, --adv-lr and --dmd-lr > 0, --dmd-fake-steps >= 1", file=sys.stderr)
+              "--student-adv and --student-dmd >= 0, --adv-lr and --dmd-lr > 0, --dmd-fake-steps >= 1", file=sys.stderr)
         raise SystemExit(2)
     if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
         print("error: --pair-noises must be >= 1 and divide --reflow-pairs", file=sys.stderr)
