@@ -20,6 +20,19 @@ def small_model() -> SafeFlowModel:
     return m
 
 
+class RootDecoder:
+    """A stand-in decoder: decode_latent puts z[:, :3] into the yaw / pelvis-xy features (4:7) of all 8 frames at
+    2 mm (2 mrad) per normalised unit, so reflow.root_motion of a latent is (2 z)^2 averaged over the three, in mm^2."""
+
+    feat_mean = torch.zeros(56)
+    feat_std = torch.full((56,), 0.002)
+
+    def decode_latent(self, hist, z):
+        f = torch.zeros(z.shape[0], 8, 56)
+        f[..., 4:7] = z[:, None, :3]
+        return f
+
+
 def student_case(n: int = 16):
     """(model, z0, z1, hist, text): :func:`small_model` and ``n`` random pairs with their conditions."""
     m = small_model()

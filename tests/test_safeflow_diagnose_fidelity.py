@@ -9,6 +9,7 @@ import torch
 
 from examples.safeflow.data import Windows, boost, prompt_actions, window_actions
 from examples.safeflow.diagnose_fidelity import distillation_gap, window_hit_rate
+from safeflow_parts import RootDecoder
 
 
 def test_window_hit_rate_counts_the_windows_that_walk():
@@ -156,24 +157,11 @@ def test_hard_pair_options_fail_closed(argv, capsys):
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
-class _RootDecoder:
-    """decode_latent puts z[:, :3] into the yaw / pelvis-xy features (4:7) of all 8 frames; the
-    feature scale is 2 mm (2 mrad) per normalised unit, so root_motion is (2 z)^2 averaged by hand."""
-
-    feat_mean = torch.zeros(56)
-    feat_std = torch.full((56,), 0.002)
-
-    def decode_latent(self, hist, z):
-        f = torch.zeros(z.shape[0], 8, 56)
-        f[..., 4:7] = z[:, None, :3]
-        return f
-
-
 def test_root_motion_is_the_decoded_root_motion_in_mm_and_mrad():
     from examples.safeflow.reflow import root_motion
 
     z = torch.tensor([[1.0, 0, 0, 5.0], [0.0, 1, 1, -3.0], [0.0, 0, 0, 9.0]])
-    got = root_motion(_RootDecoder(), torch.zeros(3, 2, 56), z)
+    got = root_motion(RootDecoder(), torch.zeros(3, 2, 56), z)
     assert torch.allclose(got, torch.tensor([4 / 3, 8 / 3, 0.0]), atol=1e-5)
 
 
@@ -191,10 +179,10 @@ def test_still_loss_adds_the_stand_rows_root_motion_only():
     base = reflow_loss(*args, u0_frac=1.0)
     assert torch.allclose(base, ((a - 1.0) ** 2).mean())
     mask = torch.tensor([True, False, False, False])
-    with_still = reflow_loss(*args, u0_frac=1.0, decoder=_RootDecoder(), still_mask=mask, still_weight=3.0)
+    with_still = reflow_loss(*args, u0_frac=1.0, decoder=RootDecoder(), still_mask=mask, still_weight=3.0)
     # the stand row's end point z0 + a = [0.5, 0, 0, 0]: root_motion (2 * 0.5)^2 / 3 = 1 / 3
     assert torch.allclose(with_still - base, torch.tensor(3.0 * 0.25 * (1 / 3)), atol=1e-6)
-    none = reflow_loss(*args, u0_frac=1.0, decoder=_RootDecoder(), still_mask=torch.zeros(4, dtype=torch.bool),
+    none = reflow_loss(*args, u0_frac=1.0, decoder=RootDecoder(), still_mask=torch.zeros(4, dtype=torch.bool),
                        still_weight=3.0)
     assert torch.allclose(none, base)
 

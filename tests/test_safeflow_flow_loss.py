@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-
-
+from safeflow_parts import RootDecoder
 
 
 class _ExactField(torch.nn.Module):
@@ -19,19 +18,6 @@ class _ExactField(torch.nn.Module):
 
     def forward(self, z, u, hist, text, mask=None, hist_mask=None):
         return (self.c - z) / (1 - u[:, None])
-
-
-class _RootDecoder:
-    """decode_latent puts z[:, :3] into the yaw / pelvis-xy features (4:7) of all 8 frames at 2 mm
-    (2 mrad) per unit, so reflow.root_motion of a latent is (2 z)^2 averaged over the three, in mm^2."""
-
-    feat_mean = torch.zeros(56)
-    feat_std = torch.full((56,), 0.002)
-
-    def decode_latent(self, hist, z):
-        f = torch.zeros(z.shape[0], 8, 56)
-        f[..., 4:7] = z[:, None, :3]
-        return f
 
 
 def _rows(n=4):
@@ -55,18 +41,18 @@ def test_the_still_term_is_the_stand_rows_decoded_root_motion_times_their_share(
     c, z1, hist, text = _rows()
     still = torch.tensor([True, False, False, False])
     # the end point of every row is c = [0.5, 0, 0, 0]: root_motion (2 * 0.5)^2 / 3 = 1 / 3 mm^2 per frame
-    got = flow_loss(_ExactField(c), z1, hist, text, still=still, still_weight=3.0, decoder=_RootDecoder())
+    got = flow_loss(_ExactField(c), z1, hist, text, still=still, still_weight=3.0, decoder=RootDecoder())
     assert float(got) == pytest.approx(3.0 * 0.25 * (1 / 3), abs=1e-6)
     two = flow_loss(_ExactField(c), z1, hist, text, still=torch.tensor([True, True, False, False]), still_weight=3.0,
-                    decoder=_RootDecoder())
+                    decoder=RootDecoder())
     assert float(two) == pytest.approx(3.0 * 0.5 * (1 / 3), abs=1e-6)
     # no stand rows, or weight 0: the plain loss
     for kw in ({"still": torch.zeros(4, dtype=torch.bool), "still_weight": 3.0}, {"still": still, "still_weight": 0.0}):
-        assert float(flow_loss(_ExactField(c), z1, hist, text, decoder=_RootDecoder(), **kw)) < 1e-10
+        assert float(flow_loss(_ExactField(c), z1, hist, text, decoder=RootDecoder(), **kw)) < 1e-10
     # a field at rest pays nothing: the term is the root motion, not any deviation
     rest = torch.zeros(4)
     assert float(flow_loss(_ExactField(rest), rest.expand(4, 4).clone(), hist, text, still=still, still_weight=3.0,
-                           decoder=_RootDecoder())) < 1e-10
+                           decoder=RootDecoder())) < 1e-10
 
 
 def test_the_still_term_needs_a_decoder():
@@ -98,11 +84,11 @@ def test_the_still_term_trains_the_stand_rows_root_to_rest():
         net = _Offset()
         opt = torch.optim.Adam(net.parameters(), 0.02)  # steps of bounded size: the loss has 1 / (1 - u)^2 in it
         for _ in range(100):
-            loss = flow_loss(net, z1, hist, text, still=still, still_weight=w, decoder=_RootDecoder())
+            loss = flow_loss(net, z1, hist, text, still=still, still_weight=w, decoder=RootDecoder())
             opt.zero_grad()
             loss.backward()
             opt.step()
-        motion[w] = float(root_motion(_RootDecoder(), hist[:1], net.b.detach()[None]))
+        motion[w] = float(root_motion(RootDecoder(), hist[:1], net.b.detach()[None]))
     assert motion[10.0] < 0.5 * motion[0.0]
 
 
@@ -121,12 +107,14 @@ def test_commanded_stand_reads_the_embedding_of_clocked_and_unclocked_rows():
     assert commanded_stand(clocked, rows, stand).tolist() == [True, True, False]
 
 
-@pytest.mark.parametrize("value", ["-1", "nan"])
-def test_a_bad_flow_still_weight_exits_2_with_one_line(value, capsys):
+@pytest.mark.parametrize("argv", [["--flow-still-weight", "-1"], ["--flow-still-weight", "nan"],
+                                  ["--nominal-start-share", "1.5"], ["--nominal-start-share", "-0.1"],
+                                  ["--nominal-start-share", "nan"]])
+def test_a_bad_flow_still_weight_or_nominal_share_exits_2_with_one_line(argv, capsys):
     from examples.safeflow.train import main
 
     with pytest.raises(SystemExit) as exc:
-        main(["--flow-still-weight", value])
+        main(argv)
     assert exc.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
 
 

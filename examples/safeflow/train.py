@@ -319,6 +319,9 @@ def main(argv=None) -> int:
         print("error: --dagger-rounds must be >= 1, --still-weight, --flow-still-weight, --student-cost, --student-skate, "
               "--student-adv and --student-dmd >= 0, --adv-lr and --dmd-lr > 0, --dmd-fake-steps >= 1", file=sys.stderr)
         raise SystemExit(2)
+    if not 0 <= args.nominal_start_share <= 1:
+        print("error: --nominal-start-share must be in [0, 1]", file=sys.stderr)
+        raise SystemExit(2)
     if args.pair_noises < 1 or args.reflow_pairs % args.pair_noises:
         print("error: --pair-noises must be >= 1 and divide --reflow-pairs", file=sys.stderr)
         raise SystemExit(2)
@@ -376,9 +379,6 @@ def main(argv=None) -> int:
                   "resumed field a clock (the resumed fields read no clock)", file=sys.stderr)
             raise SystemExit(2)
         args.clock = bool(ck["config"].get("clock", False))  # the resumed fields read the clock or do not
-    if not 0 <= args.nominal_start_share <= 1:
-        print("error: --nominal-start-share must be in [0, 1]", file=sys.stderr)
-        raise SystemExit(2)
     if args.clock_lag < 0 or (args.clock_lag > 0 and not args.clock):
         print("error: --clock-lag must be >= 0 and needs a clocked field (--clock, or a resumed clocked checkpoint)",
               file=sys.stderr)
