@@ -35,8 +35,7 @@ def mixed_stream(teacher, student, embedding: np.ndarray, segments: int, seed: i
     from .rollout import segment_seed
 
     hist, parts, gaps = student.initial_history(), [], []
-    student.start_stream()
-    clock = student.clock_state()  # one prompt clock for the stream, whichever model makes a segment (a clocked checkpoint)
+    clock = None  # a new stream's prompt clock (restore_clock(None) = start_stream), one for whichever model samples
     for k in range(segments):
         gen = teacher if schedule(k) == "T" else student
         noise = segment_seed(seed, k)
