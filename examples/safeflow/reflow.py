@@ -196,7 +196,7 @@ def hard_pair_weights(err: torch.Tensor, share: float) -> torch.Tensor:
 
 def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, frames: int = 400,
                        seed: int = 0, weights: np.ndarray | None = None, cfg: tuple = (5.0, 3.0),
-                       nominal_share: float = 0.0) -> dict:
+                       nominal_share: float = 0.0, prompt_cfg: torch.Tensor | None = None) -> dict:
     """Teacher conditions from closed-loop rollouts of ``model``'s current reflow student.
 
     Dataset windows almost never self-collide, so pairs drawn only from them teach the student
@@ -208,6 +208,7 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
     rollout's own clock (frames since its start at each cut). ``nominal_share``: the share of rollouts that
     start from the nominal pose (``SafeFlowGenerator.nominal_history``, where flowguard's stand fallback
     ends and the next prompt begins) rather than the data's standing pose, drawn from a stream of its own.
+    ``prompt_cfg`` (P, 2): each prompt's own CFG (start, end) instead of ``cfg`` (``train.py --action-cfg``).
     """
     from flowguard.protocols import Segment
 
@@ -217,17 +218,21 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
     gen = SafeFlowGenerator(model, "reflow", num_threads=None)
     rng = np.random.default_rng(seed)
     starts = np.random.default_rng(seed + 17)  # --nominal-start-share: every other draw as without it
-    rows = []
+    rows, scales = [], []
     while len(rows) < n:
-        e = embeddings[rng.choice(len(embeddings), p=weights)]
+        k = rng.choice(len(embeddings), p=weights)
+        e = embeddings[k]
         start = gen.nominal_history() if nominal_share > 0 and starts.random() < nominal_share else None
         seg = stream(gen, e, frames, seed=int(rng.integers(1 << 30)), history=start)
         for s in range(2, frames - 8, 8):
             h = Segment(seg.joint_pos[s - 2:s], seg.root_pos[s - 2:s], seg.root_quat_wxyz[s - 2:s], seg.fps)
             rows.append(gen.make_cond(h, e, clock=float(s - 2)))
+            scales.append(k)
     rows = rows[:n]
     cond = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
     cond["cfg"] = torch.tensor([list(cfg)], dtype=torch.float32).expand(n, 2).clone()
+    if prompt_cfg is not None:
+        cond["cfg"] = prompt_cfg[torch.as_tensor(scales[:n])].clone()
     return cond
 
 

@@ -80,6 +80,36 @@ def _boost_factors(items, known: set) -> dict:
     return out
 
 
+def _action_cfgs(items, known: set) -> dict:
+    """``ACTION=START,END`` strings -> {action: (start, end)}: the teacher's CFG scale for the distillation
+    pairs of these data actions (their data windows and the student's rollouts of their prompts); a
+    malformed item, an unknown action or a scale < 1 exits 2 with one line."""
+    out = {}
+    for kv in items:
+        action, sep, value = kv.partition("=")
+        try:
+            scale = tuple(float(x) for x in value.split(",")) if sep else ()
+        except ValueError:
+            scale = ()
+        if action not in known or len(scale) != 2 or not all(x >= 1.0 for x in scale):
+            print(f"error: --action-cfg {kv!r}: want ACTION=START,END with both scales >= 1 and ACTION one of "
+                  f"{sorted(known)}", file=sys.stderr)
+            raise SystemExit(2)
+        out[action] = scale
+    return out
+
+
+def per_row_cfg(actions, default: tuple, by_action: dict) -> torch.Tensor:
+    """(N, 2) CFG (start, end) per row: ``by_action[a]`` for a row whose action ``a`` has its own scale,
+    ``default`` for the rest. ``actions`` (N,): one action per row, or a set of actions per row (a prompt
+    labelling several data actions takes the largest start scale among them)."""
+    rows = []
+    for a in actions:
+        own = [by_action[x] for x in ((a,) if isinstance(a, str) else a) if x in by_action]
+        rows.append(max(own) if own else tuple(default))
+    return torch.tensor(rows, dtype=torch.float32).reshape(len(rows), 2)
+
+
 def foot_error(kin: G1Kinematics, fut_hat: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
     """(B,) mean squared distance, cm^2, between the soles of two unnormalised futures (B, 8, 56), each
     integrated from the same last history frame (yaw and xy 0): the VAE's joints and root deltas are
@@ -104,7 +134,7 @@ def history_frames(feat: torch.Tensor) -> tuple:
 
 _CACHE_KEYS = ("seed", "reflow_pairs", "cfg", "screen_pairs", "distill_boost", "distill_boost_scope", "rollout_pairs")
 # settings added later: part of the key only when not at their default, so caches written before them still match
-_LATER_CACHE_KEYS = {"unguided_teacher": False, "pair_noises": 1}
+_LATER_CACHE_KEYS = {"unguided_teacher": False, "pair_noises": 1, "action_cfg": ()}
 
 
 def _digest(tensors: dict) -> str:
@@ -264,6 +294,9 @@ def main(argv=None) -> int:
                          "their prompts (the student's own rollouts), e.g. single_foot_balance=4")
     ap.add_argument("--distill-boost-scope", choices=["both", "rollouts"], default="both",
                     help="where --distill-boost acts: teacher pairs and student rollouts, or the rollouts only")
+    ap.add_argument("--action-cfg", nargs="*", default=(), metavar="ACTION=START,END",
+                    help="reflow: the teacher's CFG scale for these data actions' distillation pairs (their windows "
+                         "and the student's rollouts of their prompts) instead of --cfg, e.g. kick=5,3")
     ap.add_argument("--unguided-teacher", action="store_true",
                     help="reflow: teacher pairs from the CFG flow without the physics guidance term (the student "
                          "meets the physics cost through --student-cost only; the guided variant keeps its guidance)")
@@ -391,6 +424,7 @@ def main(argv=None) -> int:
     if args.mirror:
         clips = with_mirrored(clips)
     factors = _boost_factors(args.distill_boost, {c.action for c in clips})  # before any training
+    action_cfg = _action_cfgs(args.action_cfg, {c.action for c in clips} | {"stand"})
     extra = read_paraphrases(args.paraphrases) if str(args.paraphrases) != "none" else None
     win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed,
                        onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra)
@@ -655,6 +689,11 @@ def main(argv=None) -> int:
         log(f"{args.rollout_pairs} teacher conditions from reflow-student rollouts")
     # each data pair's action, to report where the student disagrees with its teacher (--hard-pairs)
     pair_action = np.r_[window_actions(win, clips)[tr][idx.numpy()], np.full(len(cond["hist"]) - len(idx), "rollout")]
+    if action_cfg:  # these actions' data pairs labelled at their own CFG scale (--action-cfg)
+        cond["cfg"] = per_row_cfg(pair_action, tuple(args.cfg), action_cfg)
+        log("teacher CFG per action: " + ", ".join(f"{a} {s[0]:g} -> {s[1]:g}" for a, s in sorted(action_cfg.items()))
+            + f" ({int((pair_action[:, None] == np.array(sorted(action_cfg))[None]).any(1).sum())} data pairs), "
+            f"the rest {args.cfg[0]:g} -> {args.cfg[1]:g}")
     from flowguard.kinematic import KinematicScreen
 
     drawn = dict(cond)
@@ -767,6 +806,10 @@ def main(argv=None) -> int:
             pa = prompt_actions(win, clips)
             move = move * np.array([max(factors.get(a, 1.0) for a in pa.get(int(i), {"stand"})) for i in ids])
         pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) * move / move.sum())
+        rollout_cfg = None
+        if action_cfg:  # each training prompt's teacher CFG, by the data actions it labels (--action-cfg)
+            pa = prompt_actions(win, clips)
+            rollout_cfg = per_row_cfg([pa.get(int(i), {"stand"}) for i in ids], tuple(args.cfg), action_cfg)
         rounds = args.dagger_rounds
         phase = args.reflow_steps // (rounds + 1)
         flow_train(model.reflow, phase, 2e-4, reflow_batch, "reflow")
@@ -777,7 +820,7 @@ def main(argv=None) -> int:
             # round 0 keeps the seeds of the single-round recipe, so --dagger-rounds 1 is that recipe
             rc = rollout_conditions(model, train_emb, args.student_rollouts, frames=args.student_frames,
                                     seed=student_seed + 1000 * r, cfg=tuple(args.cfg), weights=pw / pw.sum(),
-                                    nominal_share=args.nominal_start_share)
+                                    nominal_share=args.nominal_start_share, prompt_cfg=rollout_cfg)
             rc["hist_root"] = rc["hist_root"] - torch.cat([rc["hist_root"][:, -1:, :2], torch.zeros(len(rc["hist"]), 1, 1)], 2)
             rz0, rz1 = teacher_pairs(model, cost, rc, gcfg, seed=student_seed + 1 + 1000 * r, log=log,
                                      guided=not args.unguided_teacher)
@@ -785,7 +828,9 @@ def main(argv=None) -> int:
                 keep = screen_pairs(model, rc, rz1, KinematicScreen.for_g1())
                 rz0, rz1, rc = rz0[keep], rz1[keep], {k: v[keep] for k, v in rc.items()}
             pairs = {k: torch.cat([pairs[k], v]) for k, v in {"z0": rz0, "z1": rz1, **rc}.items() if k in pairs}
-            log(f"DAgger round {r + 1}/{rounds}: {len(rz0)} teacher pairs from the student's own rollouts")
+            own = "" if rollout_cfg is None else \
+                f" ({int((rc['cfg'] != torch.tensor(list(args.cfg))).any(1).sum())} at their action's own CFG)"
+            log(f"DAgger round {r + 1}/{rounds}: {len(rz0)} teacher pairs from the student's own rollouts{own}")
             for p in model.reflow.parameters():
                 p.requires_grad_(True)
             model.train()
@@ -812,7 +857,7 @@ def main(argv=None) -> int:
                                                           "continue_flow", "fresh_flow", "flow_lr", "rollout_start", "mirror",
                                                           "rollout_cfg", "reflow_layers", "student_member", "unguided_teacher",
                                                           "pair_noises", "student_adv", "adv_lr", "adv_critic", "student_seed",
-                                                          "student_dmd", "dmd_lr", "dmd_fake_steps", "clock")}}
+                                                          "student_dmd", "dmd_lr", "dmd_fake_steps", "clock", "action_cfg")}}
     saved["recipe"]["text_keys"] = str(args.text_keys)
     if str(args.text_keys) != "none" and model.reflow.text_bank is not None:  # the bank every field shares
         phrasings = read_paraphrases(args.text_keys)
