@@ -50,3 +50,32 @@ def test_the_teacher_labels_each_row_at_its_own_scale():
     other = {**cond, "cfg": torch.tensor([[3.0, 2.0]]).expand(n, 2)}
     _, flat = teacher_pairs(model, None, other, GuidanceConfig(), nfe=3, guided=False, log=lambda *_: None)
     assert not torch.allclose(z1[[1, 3]], flat[[1, 3]], atol=1e-4)  # the scale does change the label
+
+
+def test_each_dagger_row_carries_its_own_prompts_scale(monkeypatch):
+    """reflow.rollout_conditions(prompt_cfg=): every row of a rollout gets the scale of the prompt it streamed."""
+    import numpy as np
+
+    from examples.safeflow import rollout
+    from examples.safeflow.generator import SafeFlowModel
+    from examples.safeflow.reflow import rollout_conditions
+
+    streamed = []
+    real = rollout.stream
+
+    def recording(gen, e, frames, seed=0, history=None, latencies=None):
+        streamed.append(int(e[0] > 0))  # which of the two prompts (their first entries differ in sign)
+        return real(gen, e, frames, seed=seed, history=history)
+
+    monkeypatch.setattr(rollout, "stream", recording)
+    torch.manual_seed(0)
+    model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True)
+    emb = np.full((2, 384), 1 / np.sqrt(384), np.float32)
+    emb[0, 0] = -emb[0, 0]
+    scales = torch.tensor([[3.0, 2.0], [8.0, 5.0]])
+    rc = rollout_conditions(model, emb, 2 * 8, frames=24, seed=3, cfg=(1.0, 1.0), prompt_cfg=scales)
+    assert len(streamed) == 8 and 0 < sum(streamed) < 8  # both prompts drawn
+    want = scales[torch.tensor(streamed).repeat_interleave(2)]  # two cuts per 24-frame rollout
+    torch.testing.assert_close(rc["cfg"], want, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="one \\(start, end\\) per prompt"):
+        rollout_conditions(model, emb, 2, frames=24, prompt_cfg=scales[:1])

@@ -212,13 +212,16 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
     """
     from flowguard.protocols import Segment
 
+    if prompt_cfg is not None and tuple(prompt_cfg.shape) != (len(embeddings), 2):
+        raise ValueError(f"prompt_cfg: want ({len(embeddings)}, 2), one (start, end) per prompt; got {tuple(prompt_cfg.shape)}")
+
     from .generator import SafeFlowGenerator
     from .rollout import stream
 
     gen = SafeFlowGenerator(model, "reflow", num_threads=None)
     rng = np.random.default_rng(seed)
     starts = np.random.default_rng(seed + 17)  # --nominal-start-share: every other draw as without it
-    rows, scales = [], []
+    rows, row_prompt = [], []  # each row's prompt (its --action-cfg scale)
     while len(rows) < n:
         k = rng.choice(len(embeddings), p=weights)
         e = embeddings[k]
@@ -227,12 +230,12 @@ def rollout_conditions(model: SafeFlowModel, embeddings: np.ndarray, n: int, fra
         for s in range(2, frames - 8, 8):
             h = Segment(seg.joint_pos[s - 2:s], seg.root_pos[s - 2:s], seg.root_quat_wxyz[s - 2:s], seg.fps)
             rows.append(gen.make_cond(h, e, clock=float(s - 2)))
-            scales.append(k)
+            row_prompt.append(k)
     rows = rows[:n]
     cond = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
     cond["cfg"] = torch.tensor([list(cfg)], dtype=torch.float32).expand(n, 2).clone()
     if prompt_cfg is not None:
-        cond["cfg"] = prompt_cfg[torch.as_tensor(scales[:n])].clone()
+        cond["cfg"] = prompt_cfg[torch.as_tensor(row_prompt[:n])].clone()
     return cond
 
 
