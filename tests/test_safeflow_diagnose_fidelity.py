@@ -210,7 +210,7 @@ def test_teacher_cache_is_read_back_only_for_the_same_settings_and_teacher(tmp_p
     model = SafeFlowModel(latent_dim=4, hidden=8, d_model=8, layers=1, heads=1)
     args = SimpleNamespace(seed=0, reflow_pairs=3, cfg=(3.0, 2.0), screen_pairs=True, distill_boost=(),
                            distill_boost_scope="both", rollout_pairs=0, teacher_cache=tmp_path / "pairs.npz",
-                           unguided_teacher=False, pair_noises=1)
+                           unguided_teacher=False, pair_noises=1, action_cfg=[])
     z0, z1 = torch.randn(3, 4), torch.randn(3, 4)
     cond = {"hist": torch.randn(3, 2, 56), "text": torch.randn(3, 384)}
     g = GuidanceConfig()
@@ -227,6 +227,9 @@ def test_teacher_cache_is_read_back_only_for_the_same_settings_and_teacher(tmp_p
     assert _read_teacher_cache(SimpleNamespace(**{**vars(args), "unguided_teacher": True}), model, g, cond, print) is None
     # nor are pairs labelled under several noises per condition (--pair-noises)
     assert _read_teacher_cache(SimpleNamespace(**{**vars(args), "pair_noises": 3}), model, g, cond, print) is None
+    # nor pairs with a CFG scale of their own per action (--action-cfg); "--action-cfg" with no item is the default
+    assert _read_teacher_cache(SimpleNamespace(**{**vars(args), "action_cfg": ["kick=5,3"]}), model, g, cond, print) is None
+    assert _read_teacher_cache(SimpleNamespace(**{**vars(args), "action_cfg": ()}), model, g, cond, print) is not None
     other = {**cond, "text": cond["text"] + 1e-3}
     assert _read_teacher_cache(args, model, g, other, print) is None
     with torch.no_grad():

@@ -150,7 +150,10 @@ def _cache_meta(args, model, gcfg, cond: dict) -> str:
     the settings, the guidance and the teacher's weights."""
     meta = {k: getattr(args, k) for k in _CACHE_KEYS}
     meta.update(guidance=dataclasses.asdict(gcfg), flow=_digest(model.flow.state_dict()), cond=_digest(cond))
-    meta.update({k: getattr(args, k) for k, default in _LATER_CACHE_KEYS.items() if getattr(args, k) != default})
+    for k, default in _LATER_CACHE_KEYS.items():
+        value = getattr(args, k)
+        if (tuple(value) if isinstance(value, list) else value) != default:  # "--action-cfg" alone: the default
+            meta[k] = value
     return json.dumps(meta, sort_keys=True, default=list)
 
 
