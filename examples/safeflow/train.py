@@ -62,41 +62,42 @@ def with_clock_input(ck: dict) -> SafeFlowModel:
     return model
 
 
-def _boost_factors(items, known: set) -> dict:
-    """``ACTION=FACTOR`` strings -> {action: factor}; a malformed item, an action the data does
-    not have or a factor <= 0 exits 2 with one line (a typo would otherwise boost nothing)."""
+def _per_action(items, known: set, option: str, want: str, parse) -> dict:
+    """``ACTION=VALUE`` strings -> {action: parse(VALUE)}; a malformed item, an action the data does not have
+    or a value ``parse`` refuses (returns None or raises ValueError) exits 2 with one line naming ``option``
+    and ``want`` (a typo would otherwise act on nothing)."""
     out = {}
     for kv in items:
         action, sep, value = kv.partition("=")
         try:
-            factor = float(value) if sep else float("nan")
+            parsed = parse(value) if sep else None
         except ValueError:
-            factor = float("nan")
-        if action not in known or not factor > 0:
-            print(f"error: --distill-boost {kv!r}: want ACTION=FACTOR with FACTOR > 0 and ACTION one of "
-                  f"{sorted(known)}", file=sys.stderr)
+            parsed = None
+        if action not in known or parsed is None:
+            print(f"error: {option} {kv!r}: want {want} and ACTION one of {sorted(known)}", file=sys.stderr)
             raise SystemExit(2)
-        out[action] = factor
+        out[action] = parsed
     return out
+
+
+def _boost_factors(items, known: set) -> dict:
+    """``ACTION=FACTOR`` strings -> {action: factor}, every factor > 0 (``--distill-boost``)."""
+    def factor(value: str):
+        f = float(value)
+        return f if f > 0 else None
+
+    return _per_action(items, known, "--distill-boost", "ACTION=FACTOR with FACTOR > 0", factor)
 
 
 def _action_cfgs(items, known: set) -> dict:
     """``ACTION=START,END`` strings -> {action: (start, end)}: the teacher's CFG scale for the distillation
-    pairs of these data actions (their data windows and the student's rollouts of their prompts); a
-    malformed item, an unknown action or a scale < 1 exits 2 with one line."""
-    out = {}
-    for kv in items:
-        action, sep, value = kv.partition("=")
-        try:
-            scale = tuple(float(x) for x in value.split(",")) if sep else ()
-        except ValueError:
-            scale = ()
-        if action not in known or len(scale) != 2 or not all(x >= 1.0 for x in scale):
-            print(f"error: --action-cfg {kv!r}: want ACTION=START,END with both scales >= 1 and ACTION one of "
-                  f"{sorted(known)}", file=sys.stderr)
-            raise SystemExit(2)
-        out[action] = scale
-    return out
+    pairs of these data actions (their data windows and the student's rollouts of their prompts), both
+    scales >= 1 (``--action-cfg``)."""
+    def scale(value: str):
+        s = tuple(float(x) for x in value.split(","))
+        return s if len(s) == 2 and all(x >= 1.0 for x in s) else None
+
+    return _per_action(items, known, "--action-cfg", "ACTION=START,END with both scales >= 1", scale)
 
 
 def per_row_cfg(actions, default: tuple, by_action: dict) -> torch.Tensor:
@@ -695,7 +696,7 @@ def main(argv=None) -> int:
     if action_cfg:  # these actions' data pairs labelled at their own CFG scale (--action-cfg)
         cond["cfg"] = per_row_cfg(pair_action, tuple(args.cfg), action_cfg)
         log("teacher CFG per action: " + ", ".join(f"{a} {s[0]:g} -> {s[1]:g}" for a, s in sorted(action_cfg.items()))
-            + f" ({int((pair_action[:, None] == np.array(sorted(action_cfg))[None]).any(1).sum())} data pairs), "
+            + f" ({int(np.isin(pair_action, list(action_cfg)).sum())} data pairs), "
             f"the rest {args.cfg[0]:g} -> {args.cfg[1]:g}")
     from flowguard.kinematic import KinematicScreen
 
@@ -805,14 +806,13 @@ def main(argv=None) -> int:
         # per-step bias integrates into root drift exactly on those long still rollouts
         stand = np.isin(ids, stand_ids)
         move = np.where(stand, 0.0, 1.0)
+        labels = prompt_actions(win, clips) if factors or action_cfg else {}
+        ids_actions = [labels.get(int(i), {"stand"}) for i in ids]  # the data actions each prompt labels
         if factors:
-            pa = prompt_actions(win, clips)
-            move = move * np.array([max(factors.get(a, 1.0) for a in pa.get(int(i), {"stand"})) for i in ids])
+            move = move * np.array([max(factors.get(a, 1.0) for a in acts) for acts in ids_actions])
         pw = np.where(stand, args.stand_rollout_share / stand.sum(), (1 - args.stand_rollout_share) * move / move.sum())
-        rollout_cfg = None
-        if action_cfg:  # each training prompt's teacher CFG, by the data actions it labels (--action-cfg)
-            pa = prompt_actions(win, clips)
-            rollout_cfg = per_row_cfg([pa.get(int(i), {"stand"}) for i in ids], tuple(args.cfg), action_cfg)
+        # each training prompt's teacher CFG, by the data actions it labels (--action-cfg)
+        rollout_cfg = per_row_cfg(ids_actions, tuple(args.cfg), action_cfg) if action_cfg else None
         rounds = args.dagger_rounds
         phase = args.reflow_steps // (rounds + 1)
         flow_train(model.reflow, phase, 2e-4, reflow_batch, "reflow")
