@@ -187,7 +187,48 @@ def test_still_loss_adds_the_stand_rows_root_motion_only():
     assert torch.allclose(none, base)
 
 
+class _RootAndJointDecoder(RootDecoder):
+    """RootDecoder, and z[:, 3] as every joint's angle delta (features 33:56) at 2 mrad per unit."""
+
+    def decode_latent(self, hist, z):
+        f = super().decode_latent(hist, z)
+        f[..., 33:56] = z[:, None, 3:4]
+        return f
+
+
+def test_joint_motion_is_the_decoded_joint_deltas_in_mrad():
+    from examples.safeflow.reflow import joint_motion, root_motion
+
+    z = torch.tensor([[1.0, 0, 0, 5.0], [0.0, 1, 1, -3.0], [0.0, 0, 0, 0.0]])
+    got = joint_motion(_RootAndJointDecoder(), torch.zeros(3, 2, 56), z)
+    assert torch.allclose(got, torch.tensor([100.0, 36.0, 0.0]), atol=1e-4)  # (2 mrad x z[3])^2
+    # the root term reads features 4:7 only, whatever the joints do
+    assert torch.allclose(root_motion(_RootAndJointDecoder(), torch.zeros(3, 2, 56), z), torch.tensor([4 / 3, 8 / 3, 0.0]))
+
+
+def test_still_joint_term_adds_the_stand_rows_joint_motion_only():
+    """As the root still term: still_joint_weight * (share of stand rows) * their joint_motion, by hand,
+    added to the root term, and nothing for rows not commanded "stand"."""
+    from examples.safeflow.reflow import reflow_loss
+
+    a = torch.tensor([0.5, 0.0, 0.0, 1.5])
+    net = _ConstantField(a, 0.0)
+    z0 = torch.zeros(4, 4)
+    z0[1:, 3] = 1.0  # the rows not commanded "stand" move their joints more (2.5 units)
+    args = (net, z0, torch.ones(4, 4), torch.zeros(4, 2, 56), torch.zeros(4, 384))
+    base = reflow_loss(*args, u0_frac=1.0)
+    dec, mask = _RootAndJointDecoder(), torch.tensor([True, False, False, False])
+    joints = reflow_loss(*args, u0_frac=1.0, decoder=dec, still_mask=mask, still_joint_weight=2.0)
+    assert torch.allclose(joints - base, torch.tensor(2.0 * 0.25 * 9.0), atol=1e-5)  # (2 x 1.5)^2 = 9 mrad^2
+    both = reflow_loss(*args, u0_frac=1.0, decoder=dec, still_mask=mask, still_weight=3.0, still_joint_weight=2.0)
+    assert torch.allclose(both - base, torch.tensor(3.0 * 0.25 / 3 + 2.0 * 0.25 * 9.0), atol=1e-5)
+    none = reflow_loss(*args, u0_frac=1.0, decoder=dec, still_mask=torch.zeros(4, dtype=torch.bool),
+                       still_joint_weight=2.0)
+    assert torch.allclose(none, base)
+
+
 @pytest.mark.parametrize("argv", [["--dagger-rounds", "0"], ["--still-weight", "-1"], ["--still-weight", "nan"],
+                                  ["--still-joint-weight", "-1"], ["--still-joint-weight", "nan"],
                                   ["--student-cost", "-1"], ["--student-cost", "nan"], ["--student-skate", "-1"],
                                   ["--student-skate", "nan"], ["--skate-filter", "0"], ["--skate-filter", "1.5"],
                                   ["--vae-foot-weight", "-1"], ["--vae-foot-weight", "nan"], ["--vae-beta", "0"],

@@ -72,7 +72,8 @@ def commanded_stand(net, text: torch.Tensor, stand_embeddings: torch.Tensor) -> 
 
 
 def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec_weight: float = 0.0,
-                feat_weight=None, still_mask=None, still_weight: float = 0.0, cost=None, cost_cond=None,
+                feat_weight=None, still_mask=None, still_weight: float = 0.0, still_joint_weight: float = 0.0,
+                cost=None, cost_cond=None,
                 cost_weight: float = 0.0, skate=None, skate_weight: float = 0.0, adversary=None,
                 adv_weight: float = 0.0, matcher=None, dmd_weight: float = 0.0) -> torch.Tensor:
     """Straight-path loss; a share of the times is u = 0, the only time NFE = 1 evaluates.
@@ -85,6 +86,8 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     With ``still_mask`` (B,) bool (the rows commanded "stand") and ``still_weight`` > 0, those rows'
     decoded one-step sample also pays :func:`root_motion` (mm and mrad per frame, squared): "stand"
     means a root at rest, whatever small velocity the teacher's label or the history carries.
+    ``still_joint_weight`` > 0 adds their :func:`joint_motion` (mrad per frame, squared) likewise: a root
+    pinned alone is kept still by lifting a foot (measured, twentieth round); the joints at rest forbid it.
 
     With ``cost`` (a :class:`PhysicsCost`), ``cost_cond`` (the rows' executed history frames:
     ``hist``, ``hist_q``, ``hist_root``, ``hist_rpy``) and ``cost_weight`` > 0, the student's own
@@ -114,7 +117,7 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     z_hat = zu + (1 - u[:, None]) * v  # the straight path's end point from (zu, u): the one-step sample at u = 0
     use_dec = dec_weight > 0
     use_cost = cost is not None and cost_weight > 0
-    use_still = still_weight > 0 and still_mask is not None and bool(still_mask.any())
+    use_still = (still_weight > 0 or still_joint_weight > 0) and still_mask is not None and bool(still_mask.any())
     use_skate = skate is not None and skate_weight > 0
     one_step = u == 0
     use_adv = adversary is not None and adv_weight > 0 and int(one_step.sum()) >= 2
@@ -141,7 +144,10 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
         loss = loss + skate_weight * skate(*frames).mean()
     if use_still:
         m = still_mask
-        loss = loss + still_weight * _root_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()
+        if still_weight > 0:
+            loss = loss + still_weight * _root_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()
+        if still_joint_weight > 0:
+            loss = loss + still_joint_weight * _joint_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()
     return loss
 
 
@@ -154,6 +160,17 @@ def root_motion(decoder, hist, z) -> torch.Tensor:
 def _root_motion_of(decoder, fut_n) -> torch.Tensor:
     f = fut_n * decoder.feat_std + decoder.feat_mean
     return (1e3 * f[..., 4:7]).pow(2).mean(dim=(1, 2))
+
+
+def joint_motion(decoder, hist, z) -> torch.Tensor:
+    """(B,) mean squared joint motion per frame of the decoded latents: the 23 modelled joints' angle
+    deltas in mrad (features 33:56, de-normalised with ``decoder.feat_mean/std``)."""
+    return _joint_motion_of(decoder, decoder.decode_latent(hist, z))
+
+
+def _joint_motion_of(decoder, fut_n) -> torch.Tensor:
+    f = fut_n * decoder.feat_std + decoder.feat_mean
+    return (1e3 * f[..., 33:56]).pow(2).mean(dim=(1, 2))
 
 
 def pair_disagreement(net, pairs: dict, batch: int = 4096, relative: bool = False) -> torch.Tensor:

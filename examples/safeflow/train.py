@@ -234,6 +234,9 @@ def main(argv=None) -> int:
     ap.add_argument("--still-weight", type=float, default=0.0,
                     help="reflow: weight of the decoded root motion (mm, mrad per frame, squared) on rows "
                          "commanded with a stand prompt (0 = off)")
+    ap.add_argument("--still-joint-weight", type=float, default=0.0,
+                    help="reflow: weight of the decoded joint motion (mrad per frame, squared) on the same rows: "
+                         "with the root alone pinned the student stands on one foot (0 = off)")
     ap.add_argument("--student-cost", type=float, default=0.0,
                     help="reflow: weight of the teacher's physics cost on the student's own decoded one-step "
                          "sample (0 = off; the barrier-only cost is zero on safe segments)")
@@ -350,10 +353,12 @@ def main(argv=None) -> int:
     ap.add_argument("--hard-refresh", type=int, default=250,
                     help="reflow: batches between re-measurements of the per-pair disagreement (--hard-pairs)")
     args = ap.parse_args(argv)
-    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.flow_still_weight >= 0 and args.student_cost >= 0
+    if args.dagger_rounds < 1 or not (args.still_weight >= 0 and args.still_joint_weight >= 0
+                                      and args.flow_still_weight >= 0 and args.student_cost >= 0
                                       and args.student_skate >= 0 and args.student_adv >= 0 and args.adv_lr > 0
                                       and args.student_dmd >= 0 and args.dmd_lr > 0 and args.dmd_fake_steps >= 1):
-        print("error: --dagger-rounds must be >= 1, --still-weight, --flow-still-weight, --student-cost, --student-skate, "
+        print("error: --dagger-rounds must be >= 1, --still-weight, --still-joint-weight, --flow-still-weight, "
+              "--student-cost, --student-skate, "
               "--student-adv and --student-dmd >= 0, --adv-lr and --dmd-lr > 0, --dmd-fake-steps >= 1", file=sys.stderr)
         raise SystemExit(2)
     if not 0 <= args.nominal_start_share <= 1:
@@ -771,16 +776,17 @@ def main(argv=None) -> int:
         else:
             i = torch.randint(len(pairs["z0"]), (args.batch,))
         still = None
-        if args.still_weight > 0:
+        if args.still_weight > 0 or args.still_joint_weight > 0:
             if draws.get("still") is None or len(draws["still"]) != len(pairs["z0"]):
                 draws["still"] = commanded_stand(model.reflow, pairs["text"], stand_emb)
                 log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
             still = draws["still"][i]
-        decoded = (args.dec_weight > 0 or args.still_weight > 0 or args.student_cost > 0 or args.student_skate > 0
+        decoded = (args.dec_weight > 0 or args.still_weight > 0 or args.still_joint_weight > 0 or args.student_cost > 0 or args.student_skate > 0
                    or adversary is not None)
         loss = reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
                            u0_frac=args.u0_frac, decoder=model if decoded else None,
                            dec_weight=args.dec_weight, feat_weight=fw, still_mask=still, still_weight=args.still_weight,
+                           still_joint_weight=args.still_joint_weight,
                            cost=cost, cost_weight=args.student_cost,
                            skate=skate, skate_weight=args.student_skate,
                            adversary=adversary, adv_weight=args.student_adv,
@@ -853,7 +859,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "flow_still_weight", "clock_lag", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "still_joint_weight", "flow_still_weight", "clock_lag", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
