@@ -143,34 +143,33 @@ def reflow_loss(net, z0, z1, hist, text, u0_frac: float = 0.5, decoder=None, dec
     if use_skate:
         loss = loss + skate_weight * skate(*frames).mean()
     if use_still:
-        m = still_mask
-        if still_weight > 0:
-            loss = loss + still_weight * _root_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()
-        if still_joint_weight > 0:
-            loss = loss + still_joint_weight * _joint_motion_of(decoder, fut_hat[m]).mean() * m.float().mean()
+        stand_fut, share = fut_hat[still_mask], still_mask.float().mean()
+        for weight, features in ((still_weight, _ROOT_DELTAS), (still_joint_weight, _JOINT_DELTAS)):
+            if weight > 0:
+                loss = loss + weight * _motion_of(decoder, stand_fut, features).mean() * share
     return loss
 
 
 def root_motion(decoder, hist, z) -> torch.Tensor:
     """(B,) mean squared root motion per frame of the decoded latents: pelvis xy displacement in mm
     and yaw change in mrad (features 5:7 and 4, de-normalised with ``decoder.feat_mean/std``)."""
-    return _root_motion_of(decoder, decoder.decode_latent(hist, z))
-
-
-def _root_motion_of(decoder, fut_n) -> torch.Tensor:
-    f = fut_n * decoder.feat_std + decoder.feat_mean
-    return (1e3 * f[..., 4:7]).pow(2).mean(dim=(1, 2))
+    return _motion_of(decoder, decoder.decode_latent(hist, z), _ROOT_DELTAS)
 
 
 def joint_motion(decoder, hist, z) -> torch.Tensor:
     """(B,) mean squared joint motion per frame of the decoded latents: the 23 modelled joints' angle
     deltas in mrad (features 33:56, de-normalised with ``decoder.feat_mean/std``)."""
-    return _joint_motion_of(decoder, decoder.decode_latent(hist, z))
+    return _motion_of(decoder, decoder.decode_latent(hist, z), _JOINT_DELTAS)
 
 
-def _joint_motion_of(decoder, fut_n) -> torch.Tensor:
+_ROOT_DELTAS = slice(4, 7)     # yaw change, pelvis xy displacement (features.py)
+_JOINT_DELTAS = slice(33, 56)  # the 23 joints' angle deltas
+
+
+def _motion_of(decoder, fut_n, features: slice) -> torch.Tensor:
+    """(B,) mean over frames and ``features`` of the de-normalised per-frame deltas, in milli-units, squared."""
     f = fut_n * decoder.feat_std + decoder.feat_mean
-    return (1e3 * f[..., 33:56]).pow(2).mean(dim=(1, 2))
+    return (1e3 * f[..., features]).pow(2).mean(dim=(1, 2))
 
 
 def pair_disagreement(net, pairs: dict, batch: int = 4096, relative: bool = False) -> torch.Tensor:

@@ -753,6 +753,8 @@ def main(argv=None) -> int:
                                       fake_steps=args.dmd_fake_steps)
     draws = {"w": None, "age": 0}  # --hard-pairs: draw weights, batches since they were measured
 
+    still_terms = args.still_weight > 0 or args.still_joint_weight > 0  # the stand rows' root and joint terms
+
     def reflow_batch():
         if args.hard_pairs > 0:
             # prioritised distillation: the pairs the student does not yet copy get drawn more,
@@ -776,12 +778,12 @@ def main(argv=None) -> int:
         else:
             i = torch.randint(len(pairs["z0"]), (args.batch,))
         still = None
-        if args.still_weight > 0 or args.still_joint_weight > 0:
+        if still_terms:
             if draws.get("still") is None or len(draws["still"]) != len(pairs["z0"]):
                 draws["still"] = commanded_stand(model.reflow, pairs["text"], stand_emb)
                 log(f"  stand-commanded pairs: {int(draws['still'].sum())}/{len(pairs['z0'])}")
             still = draws["still"][i]
-        decoded = (args.dec_weight > 0 or args.still_weight > 0 or args.still_joint_weight > 0 or args.student_cost > 0 or args.student_skate > 0
+        decoded = (args.dec_weight > 0 or still_terms or args.student_cost > 0 or args.student_skate > 0
                    or adversary is not None)
         loss = reflow_loss(model.reflow, pairs["z0"][i], pairs["z1"][i], pairs["hist"][i], pairs["text"][i],
                            u0_frac=args.u0_frac, decoder=model if decoded else None,
