@@ -82,9 +82,12 @@ def main(argv=None) -> int:
     ap.add_argument("--prompts", type=int, default=10)
     ap.add_argument("--png", type=Path, default=ROOT / "examples/safeflow/figures/physics_graphs.png")
     ap.add_argument("--heldout", action="store_true",
-                    help="also run the per-action fidelity table on examples/safeflow/heldout_prompts.tsv")
-    ap.add_argument("--heldout-seeds", type=int, nargs="+", default=[0],
-                    help="seeds of the held-out table (the README's numbers: 0 1 2 3 4; each share with its Wilson interval)")
+                    help="also run the per-action fidelity table on the held-out phrasings (--heldout-set)")
+    ap.add_argument("--heldout-set", choices=("heldout", "heldout_b"), default="heldout",
+                    help="which held-out phrasings (examples/safeflow/<set>_prompts.tsv)")
+    ap.add_argument("--heldout-seeds", type=int, nargs="+", default=[100],
+                    help="seeds of the held-out table (the README's numbers: 100-119, outside dev's tuning seeds 0-9; "
+                         "each share with its Wilson interval)")
     args = ap.parse_args(argv)
     pairs = val_prompts(args.prompts)
     prompts = [p for p, _ in pairs]
@@ -138,9 +141,9 @@ def main(argv=None) -> int:
               f"| {r['acc']:.1f} / {r['accx']:.0f} | {r['com']:.3f} / {r['comx']:.2f} | {r['mm']:.3f} "
               f"| {r['med']:.1f} / {r['p99']:.1f} | {100 * r['sig']:.0f} | {100 * r['top1']:.0f} | {r['skate']:.3f} |")
     if args.heldout:
-        from examples.safeflow.fidelity_eval import evaluate, summarise
+        from examples.safeflow.fidelity_eval import SETS, evaluate, summarise
 
-        rows_h = evaluate([v for _, v in VARIANTS], fidelity.read_prompt_set(fidelity.HERE / "heldout_prompts.tsv"),
+        rows_h = evaluate([v for _, v in VARIANTS], fidelity.read_prompt_set(SETS[args.heldout_set]),
                           300, seed=args.heldout_seeds, log=lambda m: print(m, file=sys.stderr))
         print("\nheld-out phrasings (signature / classifier top-1 / top-3):\n")
         print(summarise(rows_h))

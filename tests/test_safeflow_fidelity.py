@@ -9,7 +9,7 @@ from examples.safeflow import CHECKPOINT
 from examples.safeflow.data import T_FUT, T_HIST, default_motions_dir, load_clips, make_windows
 from examples.safeflow.features import decode, euler_zyx_to_quat, quat_to_euler_zyx
 from examples.safeflow.fidelity import (ACCEPTED, RULES, heading_path, local_velocity, measure, read_prompt_set,
-                                        shows_action, HERE)
+                                        shows_action)
 
 MOTIONS = default_motions_dir()
 needs_motions = pytest.mark.skipif(not (MOTIONS / "labels.tsv").exists(),
@@ -65,16 +65,33 @@ def test_signature_rules_on_synthetic_motion():
 
 
 def test_prompt_sets_are_disjoint_and_out_of_the_training_labels():
-    held = read_prompt_set(HERE / "heldout_prompts.tsv")
-    dev = read_prompt_set(HERE / "dev_prompts.tsv")
-    assert {a for a, _ in held} <= set(RULES) and {a for a, _ in held} <= set(ACCEPTED)
-    assert not {p for _, p in held} & {p for _, p in dev}
+    from examples.safeflow.fidelity_eval import SETS
+
+    sets = {name: read_prompt_set(path) for name, path in SETS.items()}
+    assert {"dev", "heldout", "heldout_b"} <= set(sets)
+    for rows in sets.values():
+        assert {a for a, _ in rows} <= set(RULES) and {a for a, _ in rows} <= set(ACCEPTED)
+        assert len({p for _, p in rows}) == len(rows)
+    names = sorted(sets)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert not {p for _, p in sets[a]} & {p for _, p in sets[b]}, (a, b)
     if (MOTIONS / "labels.tsv").exists():
         import csv
 
         with open(MOTIONS / "labels.tsv") as fh:
             train = {r["prompt"] for r in csv.DictReader(fh, delimiter="\t")}
-        assert not {p for _, p in held + dev} & train
+        assert not {p for rows in sets.values() for _, p in rows} & train
+
+
+def test_held_out_readings_default_to_seeds_outside_the_tuning_seeds():
+    from examples.safeflow.fidelity_eval import HELDOUT_SEEDS, TUNING_SEEDS, reading_seeds, tuning_seeds_in
+
+    assert not set(HELDOUT_SEEDS) & set(TUNING_SEEDS)
+    assert reading_seeds("heldout_b", None, None) == [100] and reading_seeds("dev", None, None) == [0]
+    assert reading_seeds("heldout", 7, None) == [7] and reading_seeds("heldout", 7, [3, 101]) == [3, 101]
+    assert tuning_seeds_in("heldout", [3, 101, 0]) == [0, 3]
+    assert tuning_seeds_in("heldout_b", list(HELDOUT_SEEDS)) == [] and tuning_seeds_in("dev", [0, 1]) == []
 
 
 # ---- real clips ------------------------------------------------------------------------------

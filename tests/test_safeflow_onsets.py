@@ -8,7 +8,8 @@ import torch
 
 from examples.safeflow.data import (Clip, StandPose, onset_trajectory, read_paraphrases, sampling_weights)
 from examples.safeflow.features import euler_zyx_to_quat, quat_to_euler_zyx
-from examples.safeflow.fidelity import HERE, read_prompt_set
+from examples.safeflow.fidelity import read_prompt_set
+from examples.safeflow.fidelity_eval import SETS
 from examples.safeflow.flow import VelocityField
 from examples.safeflow.train import PARAPHRASES
 
@@ -67,8 +68,8 @@ def test_paraphrases_are_out_of_the_prompt_sets_and_the_labels():
     extra = read_paraphrases(PARAPHRASES)
     phrasings = {p for ps in extra.values() for p in ps}
     assert len(phrasings) >= 20 and "stand" in extra
-    for name in ("heldout_prompts.tsv", "dev_prompts.tsv"):
-        assert not phrasings & {p for _, p in read_prompt_set(HERE / name)}
+    for path in SETS.values():
+        assert not phrasings & {p for _, p in read_prompt_set(path)}
 
 
 def test_text_retrieval_reads_an_unseen_prompt_as_its_nearest_training_prompts():

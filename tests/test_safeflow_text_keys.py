@@ -8,6 +8,7 @@ import torch
 
 from examples.safeflow.data import PromptBank, load_clips, prompt_bank, read_paraphrases
 from examples.safeflow.fidelity import HERE, read_prompt_set
+from examples.safeflow.fidelity_eval import SETS
 from examples.safeflow.flow import VelocityField
 from examples.safeflow.generator import SafeFlowModel
 from examples.safeflow.text_keys import KEYS, PARAPHRASES, keep_unchanged_keys, key_table, with_keys
@@ -103,12 +104,12 @@ def test_a_resumed_save_keeps_its_fields_keys_bit_for_bit_when_only_re_encoded()
 
 
 def test_the_key_phrasings_are_out_of_the_prompt_sets():
-    """The held-out and dev phrasings must stay unseen: no key within cosine 0.9 of one (MiniLM)."""
+    """The held-out and dev phrasings (every prompt set) must stay unseen: no key within cosine 0.9 of one (MiniLM)."""
     from flowguard.encoders import get_encoder
 
     keys = [p for ps in read_paraphrases(KEYS).values() for p in ps]
     assert len(keys) >= 80
-    held = [p for name in ("heldout_prompts.tsv", "dev_prompts.tsv") for _, p in read_prompt_set(HERE / name)]
+    held = [p for path in SETS.values() for _, p in read_prompt_set(path)]
     enc = get_encoder("minilm")
     cos = _unit(np.asarray(enc.encode(keys))) @ _unit(np.asarray(enc.encode(held))).T
     assert cos.max() < 0.9, (keys[int(cos.max(1).argmax())], float(cos.max()))

@@ -3,7 +3,7 @@
     python -m examples.safeflow.fidelity_eval --set heldout --out examples/safeflow/results/fidelity_after.csv
     python -m examples.safeflow.fidelity_eval --set dev --variants reflow --checkpoint /tmp/run/safeflow.pt
     python -m examples.safeflow.fidelity_eval --rescore examples/safeflow/results/fidelity_after.csv --out X.csv
-    python -m examples.safeflow.fidelity_eval --set heldout --variants flow reflow --seeds 0 1 2 3 4 --out Y.csv
+    python -m examples.safeflow.fidelity_eval --set heldout_b --variants flow reflow --seeds $(seq 100 119) --out Y.csv
     python -m examples.safeflow.fidelity_eval --paired A.csv B.csv [A2.csv B2.csv ...] [--paired-variants reflow reflow]
 
 ``--rescore CSV [CSV ...]`` generates nothing: it recomputes the signature columns of stored rows (they
@@ -18,7 +18,9 @@ pair's rollouts kept apart, and the bootstrap resamples the prompts with all the
 
 ``--seeds`` rolls every prompt out once per seed (rows carry ``seed``): one seed moves a prompt's
 verdict as much as its phrasing does, so the summary gives each share with its Wilson 95 % interval
-over the rollouts (n = prompts x seeds).
+over the rollouts (n = prompts x seeds). Dev readings (the tuning set) use :data:`TUNING_SEEDS` (0-9), held-out
+readings :data:`HELDOUT_SEEDS` (100-119): a held-out set read at a tuning seed gets a warning, since one seed's noise is
+the same for every prompt and candidates chosen on it read high there.
 
 Every rollout is streamed from the generator's own ``initial_history()`` (as
 ``python -m examples.safeflow.rollout``) for ``--frames`` frames. Columns: the physical
@@ -45,7 +47,29 @@ import numpy as np
 from .fidelity import (ACCEPTED, DEFAULT_RULES, HERE, RULE_SETS, fit_on_real_clips, measure, read_prompt_set,
                        shows_action, skate_speed, sole_positions)
 
-SETS = {"heldout": HERE / "heldout_prompts.tsv", "dev": HERE / "dev_prompts.tsv"}
+SETS = {"heldout": HERE / "heldout_prompts.tsv", "dev": HERE / "dev_prompts.tsv",
+        "heldout_b": HERE / "heldout_b_prompts.tsv"}
+# Noise seeds. Candidates are chosen on the dev set at TUNING_SEEDS; a held-out reading on those
+# seeds re-uses the very noise draws the choice was made on (one seed's noise is the same for every
+# prompt), so held-out sets are read at HELDOUT_SEEDS. The twenty-second round measured what the
+# overlap cost: the eighth checkpoint read 79.6 % on heldout at seeds 0-4 and 66.9 % at 100-119.
+TUNING_SEEDS = tuple(range(10))
+HELDOUT_SEEDS = tuple(range(100, 120))
+
+
+def tuning_seeds_in(set_name: str, seeds: Sequence[int]) -> list[int]:
+    """The seeds of a reading of ``set_name`` that are tuning seeds (always none for "dev")."""
+    return [] if set_name == "dev" else sorted(set(seeds) & set(TUNING_SEEDS))
+
+
+def reading_seeds(set_name: str, seed: Optional[int], seeds: Optional[Sequence[int]]) -> list[int]:
+    """The noise seeds of a reading: ``seeds``, else ``[seed]``, else the set's first protocol seed
+    (0 on dev, 100 on a held-out set)."""
+    if seeds:
+        return list(seeds)
+    if seed is not None:
+        return [seed]
+    return [TUNING_SEEDS[0] if set_name == "dev" else HELDOUT_SEEDS[0]]
 
 
 def evaluate(variants, rows, frames: int, checkpoint=None, seed: int | Sequence[int] = 0, log=print,
@@ -187,8 +211,10 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", nargs="+", default=["flow", "guided", "reflow"],
                     choices=["flow", "guided", "reflow"])
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--seeds", type=int, nargs="+", default=None, help="several seeds (overrides --seed)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="one noise seed (default: 0 on dev, the first of HELDOUT_SEEDS, 100, on a held-out set)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="several seeds (overrides --seed); held-out readings: 100-119, outside dev's tuning seeds 0-9")
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=None, help="CSV path (a .md summary is written next to it)")
     ap.add_argument("--rescore", type=Path, nargs="+", default=None, metavar="CSV",
@@ -241,7 +267,12 @@ def main(argv=None) -> int:
         except InputValidationError as e:
             print(f"error: --clock-start: {e}", file=sys.stderr)
             return 2
-    seeds = args.seeds if args.seeds else args.seed
+    seeds = reading_seeds(args.set, args.seed, args.seeds)
+    reused = tuning_seeds_in(args.set, seeds)
+    if reused:
+        print(f"warning: {args.set} read at tuning seeds {reused}: these noise draws are the ones candidates were "
+              f"chosen on at dev, so the reading is not independent of the choice (held-out seeds: "
+              f"{HELDOUT_SEEDS[0]}-{HELDOUT_SEEDS[-1]})", file=sys.stderr)
     rows = evaluate(args.variants, read_prompt_set(SETS[args.set]), args.frames, args.checkpoint, seeds,
                     log=lambda m: print(m, file=sys.stderr, flush=True), gen_kwargs=gen_kwargs, rules=args.rules)
     table = summarise(rows)
