@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from examples.safeflow.data import CLOCK_CAP, Clip, action_start, make_windows
+from examples.safeflow.data import CLOCK_CAP, Clip, action_start, make_windows, stand_pose
 from examples.safeflow.features import encode, euler_zyx_to_quat, foot_contacts
 from examples.safeflow.flow import VelocityField, condition_row
 from examples.safeflow.generator import SafeFlowGenerator, SafeFlowModel
@@ -60,6 +60,35 @@ def test_windows_carry_the_frames_since_the_action_began(kin):
             assert hits[2][0] == LEAD_IN + win.clock[r] + 7
             matched += 1
     assert matched >= 4 and win.clock[syn].min() == 0  # the natural onset starts at 0
+
+
+def test_late_onsets_start_the_action_from_its_first_frames_at_a_running_clock(kin):
+    """``late_onsets_per_clip`` (train.py --late-onsets): rows that start the clip's action from its first moving frames
+    with the clock 1..CLOCK_CAP frames on; without them the windows are those of a run without the option."""
+    from examples.safeflow.data import late_onset_windows
+
+    clip = _clip_with_lead_in()
+    plain = make_windows([clip], kin, onset_per_clip=4, seed=3)
+    again = make_windows([clip], kin, onset_per_clip=4, seed=3, late_onsets_per_clip=0)
+    assert np.array_equal(plain.feat, again.feat) and np.array_equal(plain.clock, again.clock)
+    late = make_windows([clip], kin, onset_per_clip=4, seed=3, late_onsets_per_clip=6)
+    n = len(late.feat) - len(plain.feat)
+    assert n > 0 and np.array_equal(late.feat[:len(plain.feat)], plain.feat)
+    assert late.synthetic_onset[len(plain.feat):].all() and late.onset[len(plain.feat):].all()
+    feat, cids, clocks = late_onset_windows([clip], stand_pose([clip]), kin, 6, np.random.default_rng(0))
+    assert len(feat) > 0 and (cids == 0).all()
+    # past the blend, a window's last frame is a clip frame of the action's first ~30 (the knee ramp names it),
+    # and its clock runs 1..CLOCK_CAP frames ahead of that frame's own clock
+    con = foot_contacts(kin, clip.joint_pos, clip.root_pos, clip.root_quat, 50.0)
+    knee = encode(clip.joint_pos, clip.root_pos, clip.root_quat, con)[:, 10 + 3]
+    delays = []
+    for r in range(len(feat)):
+        hits = [np.flatnonzero(np.abs(knee - v) < 1e-6) for v in feat[r, -3:, 10 + 3]]
+        if all(len(h) == 1 and h[0] > LEAD_IN for h in hits) and hits[2][0] - hits[0][0] == 2:
+            own_clock = hits[2][0] - LEAD_IN - 7
+            assert 0 <= own_clock <= 30
+            delays.append(clocks[r] - own_clock)
+    assert len(delays) >= 6 and min(delays) >= 1 and max(delays) <= CLOCK_CAP and len(set(delays)) >= 4
 
 
 def _tiny_field(clock: bool) -> VelocityField:
@@ -175,11 +204,12 @@ def test_a_lagged_clock_reads_each_row_up_to_max_lag_frames_late_and_nothing_els
 
 
 @pytest.mark.parametrize("argv", [["--clock", "--legacy"], ["--clock", "--student-adv", "0.1"], ["--clock", "--resume"],
-                                  ["--clock-lag", "8"], ["--clock", "--clock-lag", "-1"]])
+                                  ["--clock-lag", "8"], ["--clock", "--clock-lag", "-1"], ["--late-onsets", "4"],
+                                  ["--clock", "--late-onsets", "-1"]])
 def test_clock_training_options_fail_closed(argv, capsys, tmp_path):
     """The clock conditions AdaLN blocks, the critic reads embeddings alone, a resumed field that
     was trained without the clock cannot read one without training it (--fresh-flow or --continue-flow),
-    and a clock lag needs a clock."""
+    and a clock lag and late onsets need a clock."""
     from examples.safeflow.train import main
 
     if argv[-1] == "--resume":  # an unclocked checkpoint (the shipped one reads the clock since the eighteenth round)

@@ -351,6 +351,28 @@ def onset_trajectory(clip: Clip, k: int, pose: StandPose, lead: int, blend: int)
             np.concatenate([np.repeat(q_st[None], lead, 0), qb]))
 
 
+def _onset_rows(c, k: int, blend: int, pose: StandPose, kin, lead: int):
+    """The (T_HIST + T_FUT)-frame windows of one synthetic onset into clip ``c`` at its frame ``k``
+    (:func:`onset_trajectory`) whose history lies in the standing lead or the blend, each with its
+    offset ``s`` into the onset."""
+    from .features import INCREMENTAL, encode, foot_contacts
+
+    L = T_HIST + T_FUT
+    span = lead + blend + L                      # enough to cut every window of the onset
+    jp, rp, rq = onset_trajectory(Clip(c.name, c.joint_pos[k:k + span], c.root_pos[k:k + span],
+                                       c.root_quat[k:k + span], c.prompts, c.action), 0, pose, lead, blend)
+    con = foot_contacts(kin, jp, rp, rq, FPS)
+    f = encode(jp, rp, rq, con)
+    for s in range(0, min(lead + blend - 1, len(f) - L + 1)):  # a clip may end inside a long blend
+        w = f[s:s + L].copy()
+        w[0, INCREMENTAL] = w[1, INCREMENTAL]
+        yield w, s
+
+
+def _moving_frames(c) -> np.ndarray:
+    return np.flatnonzero(~_edge_runs(quiet_frames(c))[: len(c.joint_pos) - 40])
+
+
 def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude=()) -> tuple:
     """Synthetic onsets: for ``per_clip`` random frames k of each moving clip, the windows of
     :func:`onset_trajectory` (lead 3, blend 10-25 frames = 0.2-0.5 s) whose history lies in the
@@ -359,32 +381,51 @@ def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude
     clip index (N,), clock (N,)); clips named in ``exclude`` (validation) are skipped. The clock of a
     window is the clip time of its first future frame counted from the clip's action start
     (:func:`action_start`): the standing lead takes the place of the frames before ``k``."""
-    from .features import INCREMENTAL, encode, foot_contacts
-
-    L = T_HIST + T_FUT
     feats, cids, clocks = [], [], []
     lead = 3
     for ci, c in enumerate(clips):
         if base_name(c.name) in exclude or len(c.joint_pos) < 60:
             continue
-        moving = np.flatnonzero(~_edge_runs(quiet_frames(c))[: len(c.joint_pos) - 40])
+        moving = _moving_frames(c)
         if len(moving) == 0:
             continue
         # the first moving frame (the natural start) plus random frames inside the action
         ks = np.r_[moving[0], rng.choice(moving, size=per_clip - 1)]
         for k in ks:
             blend = int(rng.integers(10, 26))
-            span = lead + blend + L                      # enough to cut every window of the onset
-            jp, rp, rq = onset_trajectory(Clip(c.name, c.joint_pos[k:k + span], c.root_pos[k:k + span],
-                                               c.root_quat[k:k + span], c.prompts, c.action), 0, pose, lead, blend)
-            con = foot_contacts(kin, jp, rp, rq, FPS)
-            f = encode(jp, rp, rq, con)
-            for s in range(0, min(lead + blend - 1, len(f) - L + 1)):  # a clip may end inside a long blend
-                w = f[s:s + L].copy()
-                w[0, INCREMENTAL] = w[1, INCREMENTAL]
+            for w, s in _onset_rows(c, int(k), blend, pose, kin, lead):
                 feats.append(w)
                 cids.append(ci)
                 clocks.append(max(0, int(k) - int(moving[0]) + s + T_HIST - lead))
+    return np.stack(feats).astype(np.float32), np.array(cids), np.array(clocks, float)
+
+
+def late_onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude=()) -> tuple:
+    """Late starts: ``per_clip`` synthetic onsets into each moving clip's natural start (its first
+    moving frame), each as if the prompt had come ``d`` frames before the robot began to move
+    (d uniform in 1..:data:`CLOCK_CAP`, drawn per onset): the windows of :func:`onset_windows`'s
+    natural onset, with the clock ``d`` frames further on. :func:`onset_windows` starts an action
+    at a running clock only mid-action (its random frames k); these teach that an action not yet
+    begun at a running clock still begins from its first frames (the twenty-second round: a squat
+    not started within 0.3 s of the prompt never started). Same returns and ``exclude`` as
+    :func:`onset_windows`."""
+    feats, cids, clocks = [], [], []
+    lead = 3
+    for ci, c in enumerate(clips):
+        if base_name(c.name) in exclude or len(c.joint_pos) < 60:
+            continue
+        moving = _moving_frames(c)
+        if len(moving) == 0:
+            continue
+        for _ in range(per_clip):
+            delay = int(rng.integers(1, CLOCK_CAP + 1))
+            blend = int(rng.integers(10, 26))
+            for w, s in _onset_rows(c, int(moving[0]), blend, pose, kin, lead):
+                feats.append(w)
+                cids.append(ci)
+                clocks.append(max(0, delay + s + T_HIST - lead))
+    if not feats:
+        return np.zeros((0, T_HIST + T_FUT, 0), np.float32), np.zeros(0, int), np.zeros(0)
     return np.stack(feats).astype(np.float32), np.array(cids), np.array(clocks, float)
 
 
@@ -468,13 +509,15 @@ def prompt_bank(clips: list, extra_prompts: Optional[dict] = None) -> PromptBank
 
 
 def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, seed: int = 0,
-                 onset_per_clip: int = 0, onset_share: float = 0.0, extra_prompts: Optional[dict] = None) -> Windows:
+                 onset_per_clip: int = 0, onset_share: float = 0.0, extra_prompts: Optional[dict] = None,
+                 late_onsets_per_clip: int = 0) -> Windows:
     """Sliding (2 + 8)-frame windows of every clip, labelled per window: quiet windows at clip
     ends get stand prompts, the others the clip's prompts; ``onset`` marks windows with a quiet
     history and a moving future. ``synthetic_stand`` static stand windows are appended
     (:func:`_blend_stand_windows`, clip id -1), and ``onset_per_clip`` synthetic onsets per clip
     (:func:`onset_windows`, with the clip's id and prompts, ``onset_share`` of each action's
-    draws). ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action
+    draws), and ``late_onsets_per_clip`` late starts (:func:`late_onset_windows`, counted as
+    synthetic onsets; their own random stream, so 0 gives the windows of a run without them). ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action
     (sides swapped on mirrored clips). ``clock`` (N,): frames from the clip's action start
     (:func:`action_start`) to the window's first future frame, >= 0; stand windows carry a random
     clock in [0, ``CLOCK_CAP``] ("stand" is the same whenever it is asked for)."""
@@ -503,14 +546,21 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
             actions.append("stand" if st else c.action)
     feat = np.stack(feats)
     syn_onset = [False] * len(feats)
+    # every clip's prompt ids, in the order assigned above
+    per_clip = {}
+    for ci, st, p in zip(cids, stands, pids):
+        if not st:
+            per_clip.setdefault(ci, p)
+    synthetic = []
     if onset_per_clip > 0:
-        # every clip's prompt ids, in the order assigned above
-        per_clip = {}
-        for ci, st, p in zip(cids, stands, pids):
-            if not st:
-                per_clip.setdefault(ci, p)
-        of, oc, ock = onset_windows(clips, stand_pose(clips), kin, onset_per_clip, np.random.default_rng(seed + 7),
-                                    exclude=VAL_CLIPS)
+        synthetic.append(onset_windows(clips, stand_pose(clips), kin, onset_per_clip, np.random.default_rng(seed + 7),
+                                       exclude=VAL_CLIPS))
+    if late_onsets_per_clip > 0:
+        synthetic.append(late_onset_windows(clips, stand_pose(clips), kin, late_onsets_per_clip,
+                                            np.random.default_rng(seed + 13), exclude=VAL_CLIPS))
+    for of, oc, ock in synthetic:
+        if len(of) == 0:
+            continue
         keep = np.array([c in per_clip for c in oc], bool)
         of, oc = of[keep], oc[keep]
         clocks += list(ock[keep])

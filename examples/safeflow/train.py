@@ -280,6 +280,10 @@ def main(argv=None) -> int:
     ap.add_argument("--onset-per-clip", type=int, default=40,
                     help="synthetic onsets (standing pose -> blend -> the clip from a random frame) per clip")
     ap.add_argument("--onset-share", type=float, default=0.4, help="share of each action's draws from synthetic onsets")
+    ap.add_argument("--late-onsets", type=int, default=0, metavar="N",
+                    help="late starts per clip (data.late_onset_windows): the natural onset with the prompt clock "
+                         "1-150 frames further on, so an action not yet begun at a running clock still begins; "
+                         "needs a clocked field (0: none, the recipe so far)")
     ap.add_argument("--paraphrases", type=Path, default=PARAPHRASES,
                     help="extra phrasings per data action (TSV action, prompt); 'none' for the labels only")
     ap.add_argument("--text-keys", type=Path, default=KEYS,
@@ -425,6 +429,10 @@ def main(argv=None) -> int:
         print("error: --clock-lag must be >= 0 and needs a clocked field (--clock, or a resumed clocked checkpoint)",
               file=sys.stderr)
         raise SystemExit(2)
+    if args.late_onsets < 0 or (args.late_onsets > 0 and not args.clock):
+        print("error: --late-onsets must be >= 0 and needs a clocked field (--clock, or a resumed clocked checkpoint)",
+              file=sys.stderr)
+        raise SystemExit(2)
     if args.clock and args.student_adv > 0:  # a clocked run, new or resumed
         print("error: --student-adv cannot train a clocked student (its critic reads the embedding alone)", file=sys.stderr)
         raise SystemExit(2)
@@ -436,7 +444,8 @@ def main(argv=None) -> int:
     action_cfg = _action_cfgs(args.action_cfg, {c.action for c in clips} | {"stand"})
     extra = read_paraphrases(args.paraphrases) if str(args.paraphrases) != "none" else None
     win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed,
-                       onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra)
+                       onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra,
+                       late_onsets_per_clip=args.late_onsets)
     val_ids = [i for i, c in enumerate(clips) if base_name(c.name) in VAL_CLIPS]  # with their mirror images
     tr = ~np.isin(win.clip_ids, val_ids)
     log(f"{len(clips)} clips, {tr.sum()} train / {(~tr).sum()} val windows, {win.stand.sum()} stand "
@@ -861,7 +870,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "still_joint_weight", "flow_still_weight", "clock_lag", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "still_joint_weight", "flow_still_weight", "clock_lag", "late_onsets", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
