@@ -48,3 +48,27 @@ def test_experiment_task_lists():
     g = gate_tasks(A, gated, ["walk", "wave"], ["flip", "levitate"], 1, 150)
     assert len(g) == 4 and [t.gated for t in g] == [False, True, False, True]
     assert g[0].schedule == ((0.0, "walk"), (1.0, "flip"), (2.0, "wave"))  # thirds of a 3 s session
+
+
+def test_experiments_start_at_first_seed_and_refuse_bad_seeds(capsys):
+    """``first_seed`` (``flowguard evaluate --first-seed``) moves every experiment's base seeds and nothing else."""
+    from flowguard.cli import main
+    from flowguard.eval.tasks import seed_range
+
+    gated = Arm("toy + Gate", TOY, gated=True)
+    assert list(seed_range(3, 100)) == [100, 101, 102] and list(seed_range(2)) == [0, 1]
+    ex = executability_tasks([A], ["walk"], 3, 50, first_seed=100)
+    assert [t.seed for t in ex] == [100, 101, 102]
+    assert [t.seed for t in executability_tasks([A], ["walk"], 2, 50)] == [0, 1]  # the default: as before
+    assert {t.seed for t in stage2_tasks(A, ["walk"], ["flip"], 2, 50, first_seed=7)} == {7, 8}
+    g = gate_tasks(A, gated, ["walk"], ["flip"], 2, 150, first_seed=100)
+    assert [t.seed for t in g] == [100, 100, 101, 101]
+    moved = executability_tasks([A], ["walk"], 1, 50, first_seed=5)[0]
+    same = executability_tasks([A], ["walk"], 6, 50)[5]
+    assert moved.task_id == same.task_id  # a rollout is its content: seed 5 is seed 5 however it was asked for
+    for bad in ((0, 0), (2, -1)):
+        with pytest.raises(InputValidationError):
+            seed_range(*bad)
+    capsys.readouterr()
+    assert main(["evaluate", "executability", "--first-seed", "-1", "--out", "/nonexistent/x"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -51,7 +51,10 @@ def _arguments(p) -> None:
     p.add_argument("--ood-semantic", default="calibration/ood_unseen_verbs.txt",
                    help="semantic OOD prompts, mixed into the Gate sessions with --ood")
     p.add_argument("--num-prompts", type=int, default=6, help="prompts per set, spread over the file")
-    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--seeds", type=int, default=2, help="base seeds per prompt")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first base seed (seeds FIRST .. FIRST + SEEDS - 1): read a generator tuned at seeds 0-9 at "
+                        "others, e.g. 100")
     p.add_argument("--frames", type=int, default=300, help="reference frames per rollout")
     p.add_argument("--runs", type=int, default=100, help="latency: runs per component")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples of the AUC and tau* intervals")
@@ -184,6 +187,7 @@ def run(args) -> int:
     from ..eval.context import RunContext
     from ..eval.store import RolloutStore
 
+    tk.seed_range(args.seeds, args.first_seed)  # bad seeds fail before anything loads
     plan = build_plan(args)
     ctx = RunContext.from_plan(plan, app_dir=str(Path(args.app_dir).resolve()))
     out = Path(args.out)
@@ -196,7 +200,7 @@ def run(args) -> int:
             "JV %", "SC %"]
     if "executability" in todo:
         df, info = _run_tasks("executability", tk.executability_tasks(plan.arms_of("executability"), id_p, args.seeds,
-                                                                      args.frames), ctx, store, args, out)
+                                                                      args.frames, first_seed=args.first_seed), ctx, store, args, out)
         errors += len(info["errors"])
         _rollout_csv(df, out, "executability")
         t = analysis.summarize_arms(df)
@@ -205,7 +209,8 @@ def run(args) -> int:
     if "stage2" in todo:
         (arm,) = plan.arms_of("stage2")
         ood = _prompts(args.ood, args.num_prompts, args.app_dir)
-        df, info = _run_tasks("stage2", tk.stage2_tasks(arm, id_p, ood, args.seeds, args.frames), ctx, store, args, out)
+        df, info = _run_tasks("stage2", tk.stage2_tasks(arm, id_p, ood, args.seeds, args.frames,
+                                                        first_seed=args.first_seed), ctx, store, args, out)
         errors += len(info["errors"])
         _rollout_csv(df, out, "stage2")
         res = analysis.stage2_analysis(df, n_resamples=args.bootstrap)
@@ -225,7 +230,8 @@ def run(args) -> int:
         ood = _prompts(args.ood, args.num_prompts, args.app_dir)
         sem = _prompts(args.ood_semantic, args.num_prompts, args.app_dir)
         mixed = [o for pair in zip(ood, sem) for o in pair][: len(id_p)]
-        df, info = _run_tasks("gate", tk.gate_tasks(ungated, gated, id_p, mixed, args.seeds, args.frames), ctx, store,
+        df, info = _run_tasks("gate", tk.gate_tasks(ungated, gated, id_p, mixed, args.seeds, args.frames,
+                                                    first_seed=args.first_seed), ctx, store,
                               args, out)
         errors += len(info["errors"])
         _rollout_csv(df, out, "gate")

@@ -78,29 +78,40 @@ def pick_prompts(prompts: Sequence[str], n: int) -> list:
     return [prompts[i] for i in dict.fromkeys(idx)]
 
 
-def executability_tasks(arms: Sequence, prompts: Sequence[str], seeds: int, frames: int) -> list:
+def seed_range(seeds: int, first_seed: int = 0) -> range:
+    """The base seeds of an experiment: ``first_seed`` .. ``first_seed + seeds - 1``. A generator tuned at some
+    seeds is best read at others: one seed's noises are the same for every prompt, so a model chosen for doing
+    well on them does well on them again."""
+    if seeds < 1 or first_seed < 0:
+        raise InputValidationError(f"need seeds >= 1 and first_seed >= 0; got seeds={seeds}, first_seed={first_seed}")
+    return range(first_seed, first_seed + seeds)
+
+
+def executability_tasks(arms: Sequence, prompts: Sequence[str], seeds: int, frames: int, first_seed: int = 0) -> list:
     """Experiment 1: every arm x ID prompt x seed, one prompt per rollout."""
-    return [task(a, ((0.0, p),), s, frames, "ID") for a in arms for p in prompts for s in range(seeds)]
+    return [task(a, ((0.0, p),), s, frames, "ID") for a in arms for p in prompts for s in seed_range(seeds, first_seed)]
 
 
-def stage2_tasks(arm, id_prompts: Sequence[str], ood_prompts: Sequence[str], seeds: int, frames: int) -> list:
+def stage2_tasks(arm, id_prompts: Sequence[str], ood_prompts: Sequence[str], seeds: int, frames: int,
+                 first_seed: int = 0) -> list:
     """Experiment 2: one ungated arm (Stage 1 off, so OOD prompts reach the generator) on ID and OOD prompts."""
     if arm.gated:
         raise InputValidationError(f"stage2 needs an ungated arm; {arm.name!r} is gated")
     return [task(arm, ((0.0, p),), s, frames, g)
-            for g, ps in (("ID", id_prompts), ("OOD", ood_prompts)) for p in ps for s in range(seeds)]
+            for g, ps in (("ID", id_prompts), ("OOD", ood_prompts)) for p in ps for s in seed_range(seeds, first_seed)]
 
 
 def gate_tasks(ungated, gated, id_prompts: Sequence[str], ood_prompts: Sequence[str], seeds: int, frames: int,
-               fps: float = 50.0) -> list:
+               fps: float = 50.0, first_seed: int = 0) -> list:
     """Experiment 3: sessions ID -> OOD -> ID (thirds of the session), ungated and gated."""
+    base_seeds = seed_range(seeds, first_seed)
     third = frames / fps / 3.0
     n = min(len(id_prompts), len(ood_prompts))
     tasks = []
     for i in range(n):
         sched = ((0.0, id_prompts[i]), (round(third, 4), ood_prompts[i]),
                  (round(2 * third, 4), id_prompts[(i + 1) % len(id_prompts)]))
-        for s in range(seeds):
+        for s in base_seeds:
             for arm in (ungated, gated):
                 tasks.append(task(arm, sched, s, frames, "mixed"))
     return tasks
