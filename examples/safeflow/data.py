@@ -407,8 +407,9 @@ def late_onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, ex
     natural onset, with the clock ``d`` frames further on. :func:`onset_windows` starts an action
     at a running clock only mid-action (its random frames k); these teach that an action not yet
     begun at a running clock still begins from its first frames (the twenty-second round: a squat
-    not started within 0.3 s of the prompt never started). Same returns and ``exclude`` as
-    :func:`onset_windows`."""
+    not started within 0.3 s of the prompt never started). Measured there on the shipped flow's
+    continuation, they make it squat less, not more (examples/safeflow/README.md). Same returns and
+    ``exclude`` as :func:`onset_windows`."""
     feats, cids, clocks = [], [], []
     lead = 3
     for ci, c in enumerate(clips):
@@ -517,7 +518,8 @@ def make_windows(clips: list, kin, stride: int = 1, synthetic_stand: int = 0, se
     (:func:`_blend_stand_windows`, clip id -1), and ``onset_per_clip`` synthetic onsets per clip
     (:func:`onset_windows`, with the clip's id and prompts, ``onset_share`` of each action's
     draws), and ``late_onsets_per_clip`` late starts (:func:`late_onset_windows`, counted as
-    synthetic onsets; their own random stream, so 0 gives the windows of a run without them). ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action
+    synthetic onsets; their own random stream, so 0 gives the windows of a run without them).
+    ``extra_prompts`` (action -> [phrasings]) adds paraphrases to every clip of an action
     (sides swapped on mirrored clips). ``clock`` (N,): frames from the clip's action start
     (:func:`action_start`) to the window's first future frame, >= 0; stand windows carry a random
     clock in [0, ``CLOCK_CAP``] ("stand" is the same whenever it is asked for)."""
