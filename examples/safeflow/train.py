@@ -283,7 +283,7 @@ def main(argv=None) -> int:
     ap.add_argument("--late-onsets", type=int, default=0, metavar="N",
                     help="late starts per clip (data.late_onset_windows): the natural onset with the prompt clock "
                          "1-150 frames further on, so an action not yet begun at a running clock still begins; "
-                         "needs a clocked field (0: none, the recipe so far)")
+                         "needs a clocked field (0: none, the recipe so far; measured on the shipped flow: fewer squats)")
     ap.add_argument("--paraphrases", type=Path, default=PARAPHRASES,
                     help="extra phrasings per data action (TSV action, prompt); 'none' for the labels only")
     ap.add_argument("--text-keys", type=Path, default=KEYS,
