@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 from examples.safeflow import load_pretrained  # noqa: E402
 from examples.safeflow.data import VAL_CLIPS, default_motions_dir, read_labels  # noqa: E402
 from examples.safeflow import fidelity  # noqa: E402
+from examples.safeflow.fidelity_eval import SETS  # noqa: E402
 from examples.safeflow.fk import G1Kinematics, quat_wxyz_to_matrix  # noqa: E402
 from examples.safeflow.rollout import stream  # noqa: E402
 from flowguard.encoders import get_encoder  # noqa: E402
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--png", type=Path, default=ROOT / "examples/safeflow/figures/physics_graphs.png")
     ap.add_argument("--heldout", action="store_true",
                     help="also run the per-action fidelity table on the held-out phrasings (--heldout-set)")
-    ap.add_argument("--heldout-set", choices=("heldout", "heldout_b"), default="heldout",
+    ap.add_argument("--heldout-set", choices=sorted(set(SETS) - {"dev"}), default="heldout",
                     help="which held-out phrasings (examples/safeflow/<set>_prompts.tsv)")
     ap.add_argument("--heldout-seeds", type=int, nargs="+", default=[100],
                     help="seeds of the held-out table (the README's numbers: 100-119, outside dev's tuning seeds 0-9; "
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
               f"| {r['acc']:.1f} / {r['accx']:.0f} | {r['com']:.3f} / {r['comx']:.2f} | {r['mm']:.3f} "
               f"| {r['med']:.1f} / {r['p99']:.1f} | {100 * r['sig']:.0f} | {100 * r['top1']:.0f} | {r['skate']:.3f} |")
     if args.heldout:
-        from examples.safeflow.fidelity_eval import SETS, evaluate, summarise
+        from examples.safeflow.fidelity_eval import evaluate, summarise
 
         rows_h = evaluate([v for _, v in VARIANTS], fidelity.read_prompt_set(SETS[args.heldout_set]),
                           300, seed=args.heldout_seeds, log=lambda m: print(m, file=sys.stderr))

@@ -369,8 +369,18 @@ def _onset_rows(c, k: int, blend: int, pose: StandPose, kin, lead: int):
         yield w, s
 
 
-def _moving_frames(c) -> np.ndarray:
-    return np.flatnonzero(~_edge_runs(quiet_frames(c))[: len(c.joint_pos) - 40])
+ONSET_LEAD = 3  # standing frames before a synthetic onset's blend
+
+
+def _onset_clips(clips: list, exclude=()):
+    """(index, clip, moving frames) of every clip a synthetic onset can start: not in ``exclude``,
+    >= 60 frames, with a moving frame before its last 40."""
+    for ci, c in enumerate(clips):
+        if base_name(c.name) in exclude or len(c.joint_pos) < 60:
+            continue
+        moving = np.flatnonzero(~_edge_runs(quiet_frames(c))[: len(c.joint_pos) - 40])
+        if len(moving):
+            yield ci, c, moving
 
 
 def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude=()) -> tuple:
@@ -382,21 +392,15 @@ def onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, exclude
     window is the clip time of its first future frame counted from the clip's action start
     (:func:`action_start`): the standing lead takes the place of the frames before ``k``."""
     feats, cids, clocks = [], [], []
-    lead = 3
-    for ci, c in enumerate(clips):
-        if base_name(c.name) in exclude or len(c.joint_pos) < 60:
-            continue
-        moving = _moving_frames(c)
-        if len(moving) == 0:
-            continue
+    for ci, c, moving in _onset_clips(clips, exclude):
         # the first moving frame (the natural start) plus random frames inside the action
         ks = np.r_[moving[0], rng.choice(moving, size=per_clip - 1)]
         for k in ks:
             blend = int(rng.integers(10, 26))
-            for w, s in _onset_rows(c, int(k), blend, pose, kin, lead):
+            for w, s in _onset_rows(c, int(k), blend, pose, kin, ONSET_LEAD):
                 feats.append(w)
                 cids.append(ci)
-                clocks.append(max(0, int(k) - int(moving[0]) + s + T_HIST - lead))
+                clocks.append(max(0, int(k) - int(moving[0]) + s + T_HIST - ONSET_LEAD))
     return np.stack(feats).astype(np.float32), np.array(cids), np.array(clocks, float)
 
 
@@ -411,20 +415,14 @@ def late_onset_windows(clips: list, pose: StandPose, kin, per_clip: int, rng, ex
     continuation, they make it squat less, not more (examples/safeflow/README.md). Same returns and
     ``exclude`` as :func:`onset_windows`."""
     feats, cids, clocks = [], [], []
-    lead = 3
-    for ci, c in enumerate(clips):
-        if base_name(c.name) in exclude or len(c.joint_pos) < 60:
-            continue
-        moving = _moving_frames(c)
-        if len(moving) == 0:
-            continue
+    for ci, c, moving in _onset_clips(clips, exclude):
         for _ in range(per_clip):
             delay = int(rng.integers(1, CLOCK_CAP + 1))
             blend = int(rng.integers(10, 26))
-            for w, s in _onset_rows(c, int(moving[0]), blend, pose, kin, lead):
+            for w, s in _onset_rows(c, int(moving[0]), blend, pose, kin, ONSET_LEAD):
                 feats.append(w)
                 cids.append(ci)
-                clocks.append(max(0, delay + s + T_HIST - lead))
+                clocks.append(max(0, delay + s + T_HIST - ONSET_LEAD))
     if not feats:
         return np.zeros((0, T_HIST + T_FUT, 0), np.float32), np.zeros(0, int), np.zeros(0)
     return np.stack(feats).astype(np.float32), np.array(cids), np.array(clocks, float)

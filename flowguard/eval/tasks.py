@@ -89,7 +89,8 @@ def seed_range(seeds: int, first_seed: int = 0) -> range:
 
 def executability_tasks(arms: Sequence, prompts: Sequence[str], seeds: int, frames: int, first_seed: int = 0) -> list:
     """Experiment 1: every arm x ID prompt x seed, one prompt per rollout."""
-    return [task(a, ((0.0, p),), s, frames, "ID") for a in arms for p in prompts for s in seed_range(seeds, first_seed)]
+    base_seeds = seed_range(seeds, first_seed)
+    return [task(a, ((0.0, p),), s, frames, "ID") for a in arms for p in prompts for s in base_seeds]
 
 
 def stage2_tasks(arm, id_prompts: Sequence[str], ood_prompts: Sequence[str], seeds: int, frames: int,
@@ -97,8 +98,9 @@ def stage2_tasks(arm, id_prompts: Sequence[str], ood_prompts: Sequence[str], see
     """Experiment 2: one ungated arm (Stage 1 off, so OOD prompts reach the generator) on ID and OOD prompts."""
     if arm.gated:
         raise InputValidationError(f"stage2 needs an ungated arm; {arm.name!r} is gated")
+    base_seeds = seed_range(seeds, first_seed)
     return [task(arm, ((0.0, p),), s, frames, g)
-            for g, ps in (("ID", id_prompts), ("OOD", ood_prompts)) for p in ps for s in seed_range(seeds, first_seed)]
+            for g, ps in (("ID", id_prompts), ("OOD", ood_prompts)) for p in ps for s in base_seeds]
 
 
 def gate_tasks(ungated, gated, id_prompts: Sequence[str], ood_prompts: Sequence[str], seeds: int, frames: int,
