@@ -299,3 +299,106 @@ def least_skating(skate_per_pair: torch.Tensor, pair_action: np.ndarray, share: 
         cut = torch.quantile(skate_per_pair[idx].double(), share).item()
         keep[idx] = skate_per_pair[idx].double() <= cut
     return keep
+
+
+ONSET_TARGETS = ("teacher", "data", "agree", "lead", "lead-agree")
+ONSET_AGREEMENT = 0.5  # "agree": the teacher's motion covers at least this share of the data's along it
+ONSET_STILL = 0.05     # "agree": a data future that moves less than this (normalised units) is not judged
+
+
+def kept_rows(drawn: dict, kept: dict, keys=("hist", "text")) -> torch.Tensor:
+    """Boolean mask (N,) over the rows of ``drawn`` that ``kept`` holds, in order (a screen keeps
+    the drawn rows' order, so one pass matches them; rows equal in ``keys`` are interchangeable).
+    Raises ValueError when ``kept`` is not an ordered subset of ``drawn``."""
+    a = torch.cat([drawn[k].flatten(1) for k in keys], 1)
+    b = torch.cat([kept[k].flatten(1) for k in keys], 1)
+    mask = torch.zeros(len(a), dtype=torch.bool)
+    j = 0
+    for i in range(len(a)):
+        if j < len(b) and torch.equal(a[i], b[j]):
+            mask[i] = True
+            j += 1
+    if j != len(b):
+        raise ValueError(f"{len(b) - j} kept rows are not in the drawn conditions")
+    return mask
+
+
+def data_latents(model: SafeFlowModel, windows_n: torch.Tensor, batch: int = 4096) -> torch.Tensor:
+    """The normalised VAE latents (N, D) of normalised (history + future) windows (N, 10, 56): the
+    data's own future for each condition, the target a flow-matching pair would carry."""
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(windows_n), batch):
+            out.append((model.vae.encode(windows_n[s:s + batch])[0] - model.z_mean) / model.z_std)
+    return torch.cat(out)
+
+
+def onset_motion(model: SafeFlowModel, hist_n: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """(N, 27): how far the decoded future of latents ``z`` moves from the last history frame, in
+    normalised features: joint angles and pelvis height at the last future frame minus the last
+    history frame's, and the summed pelvis xy displacement and yaw change of the 8 frames."""
+    with torch.no_grad():
+        fut = model.decode_latent(hist_n, z)
+    pose = torch.tensor([7, *range(10, 33)])
+    moved = fut[:, -1, pose] - hist_n[:, -1, pose]
+    return torch.cat([moved, fut[:, :, 4:7].sum(1)], 1)
+
+
+def still_history(hist_n: torch.Tensor, tol: float = 1e-5) -> torch.Tensor:
+    """Boolean mask (N,): the histories (N, 2, 56) whose two frames are one pose at rest (a synthetic
+    onset's standing lead, where the text alone must start the action)."""
+    return (hist_n[:, 1] - hist_n[:, 0]).abs().amax(1) <= tol
+
+
+def onset_agreement(teacher: torch.Tensor, data: torch.Tensor, share: float = ONSET_AGREEMENT,
+                    still: float = ONSET_STILL) -> torch.Tensor:
+    """Boolean mask (N,): the onset pairs whose teacher motion (N, K) goes along the data's own
+    motion (N, K) by at least ``share`` of its length (projection), or whose data future barely
+    moves (norm < ``still``, nothing to judge). A teacher that stays standing where the clip starts
+    its action fails; one that starts it, at its own pace and style, passes."""
+    norm2 = (data ** 2).sum(1)
+    along = (teacher * data).sum(1)
+    return (norm2 < still ** 2) | (along >= share * norm2)
+
+
+def onset_pairs(mode: str, model: SafeFlowModel, drawn: dict, z0, z1, cond: dict, pair_action: np.ndarray,
+                windows_n: torch.Tensor, synthetic: np.ndarray, log=print, share: float = ONSET_AGREEMENT) -> tuple:
+    """The teacher pairs (z0, z1, cond, pair_action) with their synthetic-onset rows changed by ``mode``
+    (:data:`ONSET_TARGETS`, ``train.py --onset-targets``): ``data``, their target is the data's own
+    future (:func:`data_latents`) at the pair's noise; ``lead``, likewise for those whose history is
+    the standing lead alone (:func:`still_history`), the teacher's sample elsewhere; ``agree``, only
+    those whose teacher sample moves along the data's future by ``share`` of it
+    (:func:`onset_agreement`) stay; ``lead-agree``, ``lead`` at the lead and ``agree`` on the rest.
+    ``drawn``: the conditions before the screen, whose first ``len(windows_n)`` rows are the data
+    windows ``windows_n`` (N, 10, 56), ``synthetic`` (N,) marking the synthetic onsets; ``cond`` holds
+    the rows that passed the screen."""
+    if mode not in ONSET_TARGETS:
+        raise ValueError(f"onset targets must be one of {ONSET_TARGETS}, not {mode!r}")
+    if mode == "teacher":
+        return z0, z1, cond, pair_action
+    kept = kept_rows(drawn, cond)
+    n_drawn = len(drawn["hist"])
+    onset = torch.from_numpy(np.r_[np.asarray(synthetic, bool), np.zeros(n_drawn - len(windows_n), bool)])
+    rows = torch.nonzero(onset & kept).squeeze(1)           # drawn rows that are kept synthetic onsets
+    where = torch.cumsum(kept.long(), 0)[rows] - 1          # ... and their place among the kept pairs
+    data = data_latents(model, windows_n[rows])
+    agree = onset_agreement(onset_motion(model, cond["hist"][where], z1[where]),
+                            onset_motion(model, cond["hist"][where], data), share=share)
+    actions = pair_action[where.numpy()]
+    per = {a: f"{float(agree[torch.from_numpy(actions == a)].float().mean()):.0%}" for a in np.unique(actions)}
+    log(f"onset pairs: {len(rows)} synthetic onsets among {len(z0)} pairs; the teacher moves along the data's "
+        f"future in {float(agree.float().mean()):.0%} (" + ", ".join(f"{a} {x}" for a, x in sorted(per.items())) + ")")
+    replace = torch.ones(len(rows), dtype=torch.bool) if mode == "data" else torch.zeros(len(rows), dtype=torch.bool)
+    if mode in ("lead", "lead-agree"):
+        replace = still_history(cond["hist"][where])
+    if replace.any():
+        z1 = z1.clone()
+        z1[where[replace]] = data[replace]
+        log(f"onset pairs: {int(replace.sum())} targets replaced by the data's own future")
+    if mode not in ("agree", "lead-agree"):
+        return z0, z1, cond, pair_action
+    keep = torch.ones(len(z0), dtype=torch.bool)
+    keep[where[~agree & ~replace]] = False
+    log(f"onset pairs: kept {int(keep.sum())}/{len(keep)} (dropped {int((~agree & ~replace).sum())} that do not start "
+        "the action)")
+    return z0[keep], z1[keep], {k: v[keep] for k, v in cond.items()}, pair_action[keep.numpy()]

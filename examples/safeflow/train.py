@@ -29,8 +29,9 @@ from .fk import G1Kinematics
 from .flow import FlowEnsemble, condition_row, with_clock_lag
 from .generator import SafeFlowModel
 from .guidance import FootSkate, GuidanceConfig, PhysicsCost
-from .reflow import (commanded_stand, flow_loss, hard_pair_weights, least_skating, pair_disagreement, pair_skate,
-                     reflow_loss, repeat_rows, rollout_conditions, screen_pairs, teacher_pairs)
+from .reflow import (ONSET_AGREEMENT, ONSET_TARGETS, commanded_stand, flow_loss, hard_pair_weights, least_skating, onset_pairs,
+                     pair_disagreement, pair_skate, reflow_loss, repeat_rows, rollout_conditions, screen_pairs,
+                     teacher_pairs)
 from .rollout_training import RolloutPool, chain_starts, vae_rollout_windows
 from .text_keys import KEYS, PARAPHRASES, keep_unchanged_keys, key_table, with_keys
 from .vae import vae_loss
@@ -263,6 +264,14 @@ def main(argv=None) -> int:
     ap.add_argument("--skate-filter", type=float, default=1.0,
                     help="reflow: distil only this share of each action's data teacher pairs, those whose decoded "
                          "sample skates least (guidance.FootSkate; 1 = all)")
+    ap.add_argument("--onset-targets", choices=ONSET_TARGETS, default="teacher",
+                    help="reflow: what the synthetic-onset pairs (a standing history, an action's text) distil: the "
+                         "guided teacher's samples ('teacher', the shipped recipe); the data's own future encoded "
+                         "('data': the onset no longer hangs on the noise); or only the teacher samples that move "
+                         "along the data's future ('agree', reflow.onset_agreement)")
+    ap.add_argument("--onset-agreement", type=float, default=ONSET_AGREEMENT, metavar="SHARE",
+                    help="--onset-targets agree: the share of the data's onset motion the teacher's sample must cover "
+                         "along it to be distilled")
     ap.add_argument("--dagger-rounds", type=int, default=1,
                     help="reflow: rounds of --student-rollouts teacher-labelled student states; the distillation "
                          "steps are split into rounds + 1 equal phases, a round after each phase but the last")
@@ -376,6 +385,9 @@ def main(argv=None) -> int:
         raise SystemExit(2)
     if not 0.0 < args.skate_filter <= 1.0:
         print("error: --skate-filter must be in (0, 1]", file=sys.stderr)
+        raise SystemExit(2)
+    if not 0.0 < args.onset_agreement <= 2.0:  # a share of the data's motion (overshoot allowed)
+        print("error: --onset-agreement must be in (0, 2]", file=sys.stderr)
         raise SystemExit(2)
     if not 0.0 <= args.hard_pairs <= 1.0 or args.hard_refresh < 1:
         print("error: --hard-pairs must be in [0, 1] and --hard-refresh >= 1", file=sys.stderr)
@@ -727,6 +739,10 @@ def main(argv=None) -> int:
             cond = {k: v[keep] for k, v in cond.items()}
             pair_action = pair_action[keep.numpy()]
         _write_teacher_cache(args, model, gcfg, drawn, z0, z1, cond, pair_action)
+    if args.onset_targets != "teacher":
+        z0, z1, cond, pair_action = onset_pairs(args.onset_targets, model, drawn, z0, z1, cond, pair_action,
+                                                fn_tr[idx], win.synthetic_onset[tr][idx.numpy()], log,
+                                                share=args.onset_agreement)
     if args.skate_filter < 1.0:
         keep = least_skating(pair_skate(model, FootSkate(kin), cond, z1), pair_action, args.skate_filter)
         log(f"skate filter: kept {int(keep.sum())}/{len(keep)} teacher pairs (the {args.skate_filter:.0%} of each "
@@ -870,7 +886,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "still_joint_weight", "flow_still_weight", "clock_lag", "late_onsets", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share",
+                                                          "student_frames", "dagger_rounds", "still_weight", "still_joint_weight", "flow_still_weight", "clock_lag", "late_onsets", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share", "onset_targets", "onset_agreement",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
