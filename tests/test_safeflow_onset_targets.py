@@ -148,3 +148,23 @@ def test_lead_targets_replace_only_the_onsets_whose_history_stands(mode, monkeyp
         assert len(z1l) == len(z1) - 1
         torch.testing.assert_close(condl["hist"], cond["hist"][[0, 1, 2, 4]], rtol=0, atol=0)
         torch.testing.assert_close(z1l[[0, 1, 3]], z1[[0, 1, 4]], rtol=0, atol=0)
+
+
+def test_onset_actions_limit_the_change_to_those_actions_onsets():
+    model = small_model().eval()
+    windows, drawn, cond, z0, z1, action, synthetic = _pairs(model)
+    # synthetic onsets among the pairs: rows 0 (squat), 2 (kick), 3 (walk)
+    _, z1k, _, _ = onset_pairs("data", model, drawn, z0, z1, cond, action, windows, synthetic,
+                               log=lambda *_: None, actions={"kick"})
+    torch.testing.assert_close(z1k[2], data_latents(model, windows)[3])
+    for row in (0, 1, 3, 4):
+        torch.testing.assert_close(z1k[row], z1[row], rtol=0, atol=0)
+
+
+def test_train_refuses_onset_actions_without_training_clips(tmp_path, capsys, motions):
+    from examples.safeflow import train
+
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--out", str(tmp_path / "out"), "--motions", str(motions), "--onset-targets", "data",
+                    "--onset-actions", "kick", "moonwalk"])
+    assert exc.value.code == 2 and "moonwalk" in capsys.readouterr().err

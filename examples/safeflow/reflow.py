@@ -362,7 +362,8 @@ def onset_agreement(teacher: torch.Tensor, data: torch.Tensor, share: float = ON
 
 
 def onset_pairs(mode: str, model: SafeFlowModel, drawn: dict, z0, z1, cond: dict, pair_action: np.ndarray,
-                windows_n: torch.Tensor, synthetic: np.ndarray, log=print, share: float = ONSET_AGREEMENT) -> tuple:
+                windows_n: torch.Tensor, synthetic: np.ndarray, log=print, share: float = ONSET_AGREEMENT,
+                actions=None) -> tuple:
     """The teacher pairs (z0, z1, cond, pair_action) with their synthetic-onset rows changed by ``mode``
     (:data:`ONSET_TARGETS`, ``train.py --onset-targets``): ``data``, their target is the data's own
     future (:func:`data_latents`) at the pair's noise; ``lead``, likewise for those whose history is
@@ -371,7 +372,7 @@ def onset_pairs(mode: str, model: SafeFlowModel, drawn: dict, z0, z1, cond: dict
     (:func:`onset_agreement`) stay; ``lead-agree``, ``lead`` at the lead and ``agree`` on the rest.
     ``drawn``: the conditions before the screen, whose first ``len(windows_n)`` rows are the data
     windows ``windows_n`` (N, 10, 56), ``synthetic`` (N,) marking the synthetic onsets; ``cond`` holds
-    the rows that passed the screen."""
+    the rows that passed the screen. ``actions``: change only these actions' onsets (None: all)."""
     if mode not in ONSET_TARGETS:
         raise ValueError(f"onset targets must be one of {ONSET_TARGETS}, not {mode!r}")
     if mode == "teacher":
@@ -381,6 +382,9 @@ def onset_pairs(mode: str, model: SafeFlowModel, drawn: dict, z0, z1, cond: dict
     onset = torch.from_numpy(np.r_[np.asarray(synthetic, bool), np.zeros(n_drawn - len(windows_n), bool)])
     rows = torch.nonzero(onset & kept).squeeze(1)           # drawn rows that are kept synthetic onsets
     where = torch.cumsum(kept.long(), 0)[rows] - 1          # ... and their place among the kept pairs
+    if actions is not None:
+        mine = torch.from_numpy(np.isin(pair_action[where.numpy()], list(actions)))
+        rows, where = rows[mine], where[mine]
     data = data_latents(model, windows_n[rows])
     agree = onset_agreement(onset_motion(model, cond["hist"][where], z1[where]),
                             onset_motion(model, cond["hist"][where], data), share=share)

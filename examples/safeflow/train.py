@@ -269,6 +269,8 @@ def main(argv=None) -> int:
                          "guided teacher's samples ('teacher', the shipped recipe); the data's own future encoded "
                          "('data': the onset no longer hangs on the noise); or only the teacher samples that move "
                          "along the data's future ('agree', reflow.onset_agreement)")
+    ap.add_argument("--onset-actions", nargs="+", default=None, metavar="ACTION",
+                    help="--onset-targets: change only these training actions' onset pairs (default: every action's)")
     ap.add_argument("--onset-agreement", type=float, default=ONSET_AGREEMENT, metavar="SHARE",
                     help="--onset-targets agree: the share of the data's onset motion the teacher's sample must cover "
                          "along it to be distilled")
@@ -454,6 +456,10 @@ def main(argv=None) -> int:
         clips = with_mirrored(clips)
     factors = _boost_factors(args.distill_boost, {c.action for c in clips})  # before any training
     action_cfg = _action_cfgs(args.action_cfg, {c.action for c in clips} | {"stand"})
+    unknown = sorted(set(args.onset_actions or ()) - {c.action for c in clips})
+    if unknown:
+        print(f"error: --onset-actions: no training clips of {', '.join(unknown)}", file=sys.stderr)
+        raise SystemExit(2)
     extra = read_paraphrases(args.paraphrases) if str(args.paraphrases) != "none" else None
     win = make_windows(clips, kin, synthetic_stand=args.synthetic_stand, seed=args.seed,
                        onset_per_clip=args.onset_per_clip, onset_share=args.onset_share, extra_prompts=extra,
@@ -742,7 +748,7 @@ def main(argv=None) -> int:
     if args.onset_targets != "teacher":
         z0, z1, cond, pair_action = onset_pairs(args.onset_targets, model, drawn, z0, z1, cond, pair_action,
                                                 fn_tr[idx], win.synthetic_onset[tr][idx.numpy()], log,
-                                                share=args.onset_agreement)
+                                                share=args.onset_agreement, actions=args.onset_actions)
     if args.skate_filter < 1.0:
         keep = least_skating(pair_skate(model, FootSkate(kin), cond, z1), pair_action, args.skate_filter)
         log(f"skate filter: kept {int(keep.sum())}/{len(keep)} teacher pairs (the {args.skate_filter:.0%} of each "
@@ -886,7 +892,7 @@ def main(argv=None) -> int:
                 "rollout_pairs": args.rollout_pairs, "screen_pairs": bool(args.screen_pairs),
                 "recipe": {k: getattr(args, k) for k in ("legacy", "layers", "synthetic_stand", "hist_noise", "hist_drop",
                                                           "text_drop", "root_weight", "vae_foot_weight", "vae_beta", "vae_rollout_share", "student_rollouts", "stand_rollout_share",
-                                                          "student_frames", "dagger_rounds", "still_weight", "still_joint_weight", "flow_still_weight", "clock_lag", "late_onsets", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share", "onset_targets", "onset_agreement",
+                                                          "student_frames", "dagger_rounds", "still_weight", "still_joint_weight", "flow_still_weight", "clock_lag", "late_onsets", "nominal_start_share", "student_cost", "student_skate", "skate_filter", "u0_frac", "vae_steps", "onset_per_clip", "onset_share", "onset_targets", "onset_agreement", "onset_actions",
                                                           "text_tau", "dec_weight", "rollout_share", "rollout_depth",
                                                           "flow_steps", "reflow_pairs", "reflow_steps", "distill_boost",
                                                           "distill_boost_scope", "student_init", "hard_pairs", "hard_measure", "hard_refresh",
