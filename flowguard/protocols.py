@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Optional, Protocol, Sequence, Tuple, runtime_checkable
 
 import numpy as np
 
@@ -222,6 +222,11 @@ class MotionGenerator(Protocol):
     example the time since its prompt began). flowguard calls it (:func:`start_stream`) before the
     first sample of every stream: a Gate session's start and ``reset()``, after its warm-up sample,
     and each rollout of the evaluation harness.
+
+    Optional too, for such a generator: ``stream_state()`` (its state between samples, opaque) and
+    ``restore_stream_state(state)``. A Gate session with lookahead takes the state before it begins
+    a step ahead and restores it when that step is dropped unexecuted (:func:`stream_state`), so a
+    dropped sample leaves no trace and the session decides as one without lookahead would.
     """
 
     history_frames: int
@@ -253,6 +258,21 @@ def start_stream(generator: Any) -> None:
     hook = getattr(generator, "start_stream", None)
     if callable(hook):
         hook()
+
+
+def stream_state(generator: Any) -> Optional[Tuple[Any]]:
+    """``(state,)`` of a generator with ``stream_state()`` and ``restore_stream_state()``, else None
+    (a generator that keeps nothing between samples, or does not say)."""
+    get = getattr(generator, "stream_state", None)
+    if callable(get) and callable(getattr(generator, "restore_stream_state", None)):
+        return (get(),)
+    return None
+
+
+def restore_stream_state(generator: Any, saved: Optional[Tuple[Any]]) -> None:
+    """Give ``generator`` back a state taken by :func:`stream_state` (None: nothing to restore)."""
+    if saved is not None:
+        generator.restore_stream_state(saved[0])
 
 
 def has_velocity_field(generator: Any) -> bool:

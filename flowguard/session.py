@@ -26,7 +26,8 @@ import numpy as np
 
 from .decision import Decision
 from .errors import ConfigError, FlowguardError, StageTimeoutError
-from .protocols import Segment, StageResult, as_fps, has_velocity_field, same_fps, start_stream
+from .protocols import (Segment, StageResult, as_fps, has_velocity_field, restore_stream_state, same_fps, start_stream,
+                        stream_state)
 from .stages import _describe, _ms, instability_result, kinematic_result, kinematic_results_with_stop, semantic_result
 from .watchdog import GeneratorWatchdog
 
@@ -76,6 +77,7 @@ class _Begun:
     after: Optional[StreamState] = None
     begin_ms: float = 0.0
     screen_job: Optional[int] = None  # Stage 3 sent to the session's KinematicWorker, verdict not yet read
+    stream_before: Optional[tuple] = None  # a lookahead step: the generator's stream state before it was begun
 
 
 class _Rejection(Exception):
@@ -287,7 +289,9 @@ class GuardedGenerator:
         if self.lookahead and begun.after is not None:
             # Predict "accepted, same prompt": the next generation runs here while this step's
             # probes finish on the other core; it is dropped below if the prediction fails.
+            before = stream_state(self.generator)
             self._ahead = self._begin(prompt, begun.after)
+            self._ahead.stream_before = before
         decision = self._finish(begun)
         if self._ahead is not None and self.state is not self._ahead.state:
             self._drop_ahead()
@@ -311,6 +315,9 @@ class GuardedGenerator:
         ahead, self._ahead = self._ahead, None
         if ahead is not None:
             self.lookahead_misses += 1
+            # Nothing has sampled since it was begun: the generator forgets the dropped sample
+            # (a prompt clock, say, reads as it would have without lookahead).
+            restore_stream_state(self.generator, ahead.stream_before)
             if ahead.probe is not None and self.monitor is not None:
                 self.monitor.discard(ahead.probe)
             if self.screen_worker is not None:

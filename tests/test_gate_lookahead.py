@@ -16,6 +16,7 @@ from flowguard.gate import Gate, StageBudgets
 from flowguard.instability import InstabilityMonitor
 from flowguard.instability_async import ConcurrentInstabilityMonitor
 from flowguard.kinematic import KinematicScreen
+from flowguard.protocols import Segment
 from flowguard.testing import ToyFlowGenerator
 
 SCRIPT = (["walk forward"] * 5 + [OOD_PROMPT] * 3 + ["squat down"] * 4 + ["stand"] * 2 + ["wave"] * 6
@@ -42,9 +43,39 @@ def in_process(tau, dim):
                                      history_size=200)
 
 
-def session(spec, parts, tau, lookahead, prompts=SCRIPT, worker="thread", **gen_kw):
+class ClockedToy(ToyFlowGenerator):
+    """The toy with a prompt clock, as the reference generator has: frames since the first sample of
+    its embedding in this stream, shown in what it returns (every frame's first joint 1e-5 rad per
+    clock frame off), with flowguard's optional stream-state protocol."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self._clock = None
+        self.clocks_read = []
+
+    def start_stream(self):
+        self._clock = None
+
+    def stream_state(self):
+        return self._clock
+
+    def restore_stream_state(self, state):
+        self._clock = state
+
+    def sample(self, history, embedding, *, probe=None, seed=None):
+        key = np.asarray(embedding).tobytes()
+        clock = self._clock[1] + self.future_frames if self._clock is not None and self._clock[0] == key else 0
+        self._clock = (key, clock)
+        self.clocks_read.append(clock)
+        seg = super().sample(history, embedding, probe=probe, seed=seed)
+        q = np.array(seg.joint_pos)
+        q[:, 0] += 1e-5 * clock
+        return Segment(q, seg.root_pos, seg.root_quat_wxyz, seg.fps)
+
+
+def session(spec, parts, tau, lookahead, prompts=SCRIPT, worker="thread", generator=ToyFlowGenerator, **gen_kw):
     dim = parts[1]["walk forward"].shape[0]
-    gen = ToyFlowGenerator(spec, embedding_dim=dim, instability=2.0, **gen_kw)
+    gen = generator(spec, embedding_dim=dim, instability=2.0, **gen_kw)
     monitor = concurrent(tau) if worker == "thread" else in_process(tau, dim)
     guarded = gate_with(spec, parts, monitor).wrap(gen, seed=3, lookahead=lookahead)
     try:
@@ -85,6 +116,20 @@ def test_lookahead_gives_the_same_decisions_segments_and_R_as_the_plain_session(
     assert guarded.lookahead_hits + guarded.lookahead_misses <= len(SCRIPT)
     if worker == "process":  # the worker took part (else the chunks ran here and nothing was shown)
         assert guarded.monitor.chunks["worker"] > 0, guarded.monitor.chunks
+
+
+def test_a_dropped_step_leaves_no_trace_in_a_stateful_generator(spec, parts, tau):
+    # Stage 2 rejects some steps, among them steps of a command that goes on (the fallback command
+    # while a rejected prompt is repeated): their lookahead samples are dropped. A generator with a
+    # prompt clock must read the clock it would have read without lookahead, so the decisions and the
+    # executed frames stay the same.
+    prompts = SCRIPT + ["walk forward"] * 8 + [OOD_PROMPT] * 2 + ["squat down"] * 8
+    plain, _, _, gen_plain = session(spec, parts, tau, False, prompts=prompts, generator=ClockedToy)
+    ahead, _, guarded, gen_ahead = session(spec, parts, tau, True, prompts=prompts, generator=ClockedToy)
+    assert guarded.lookahead_misses > 0 and max(gen_plain.clocks_read) > 0
+    assert [summary(d) for d in ahead] == [summary(d) for d in plain]
+    for a, b in zip(ahead, plain):
+        np.testing.assert_array_equal(a.executed.joint_pos, b.executed.joint_pos)
 
 
 def test_a_dropped_step_is_never_executed_and_its_generation_is_redone(spec, parts):

@@ -310,3 +310,30 @@ def test_a_clock_state_carries_one_stream_across_generators():
     assert b.next_clock(e) == 32.0 and a.next_clock(e) == 24.0  # a state is a copy, not a shared counter
     b.restore_clock(None)
     assert b.next_clock(e) == 0.0
+
+
+def test_the_generator_speaks_flowguards_stream_state_protocol():
+    """protocols.stream_state / restore_stream_state: what a Gate with lookahead uses to forget a dropped sample."""
+    from flowguard.protocols import restore_stream_state, stream_state
+
+    torch.manual_seed(0)
+    model = SafeFlowModel(d_model=32, layers=1, heads=2, hidden=64, adaln=True, clock=True)
+    gen = SafeFlowGenerator(model, "reflow", num_threads=None)
+    e = np.full(384, 1 / np.sqrt(384), np.float32)
+    h = gen.initial_history()
+    for _ in range(2):
+        h = gen.sample(h, e, seed=0).tail(2)
+    saved = stream_state(gen)
+    gen.sample(h, e, seed=0)  # a sample that is then dropped
+    assert gen.next_clock(e) == 24.0
+    restore_stream_state(gen, saved)
+    assert gen.next_clock(e) == 16.0
+    restore_stream_state(gen, None)  # a generator that keeps nothing: nothing restored
+    assert gen.next_clock(e) == 16.0
+    assert stream_state(object()) is None
+
+    class OnlyReads:
+        def stream_state(self):
+            return 1
+
+    assert stream_state(OnlyReads()) is None  # half the protocol is none of it

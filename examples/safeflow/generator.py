@@ -171,6 +171,14 @@ class SafeFlowGenerator:
         """Set the prompt clock to a :meth:`clock_state` (None: a new stream, as :meth:`start_stream`)."""
         self._clock = state
 
+    def stream_state(self) -> Optional[tuple]:
+        """flowguard's optional stream-state protocol (protocols.stream_state): the prompt clock."""
+        return self.clock_state()
+
+    def restore_stream_state(self, state: Optional[tuple]) -> None:
+        """flowguard's optional stream-state protocol: a Gate with lookahead restores the clock of a dropped sample."""
+        self.restore_clock(state)
+
     def next_clock(self, embedding: np.ndarray) -> float:
         """The prompt clock (frames) the next sample of ``embedding`` reads: ``clock_start`` for a new prompt or stream."""
         key = np.asarray(embedding, np.float32).tobytes()
