@@ -173,6 +173,7 @@ class GuardedGenerator:
         self._embeddings: "OrderedDict[str, np.ndarray]" = OrderedDict()
         self._watchdog: Optional[GeneratorWatchdog] = None
         self._generator_ok = True
+        self._distrust = ""  # why the generator is not trusted until reset() (when not _generator_ok)
         self.state = StreamState(history=self._checked_history(history))
         # The fallback command must be ready before the session starts (this also loads the encoder).
         self._embed(self.gate.fallback.prompt)
@@ -266,7 +267,7 @@ class GuardedGenerator:
             self.monitor = self.gate.instability.fresh()
         elif self.monitor is not None:
             self.monitor.reset()
-        self._generator_ok = True
+        self._generator_ok, self._distrust = True, ""
         if self._ahead is not None and self.screen_worker is not None:
             self.screen_worker.discard(self._ahead.screen_job)
         self._ahead = None  # the monitor's reset abandons its probe
@@ -289,7 +290,7 @@ class GuardedGenerator:
         if self.lookahead and begun.after is not None:
             # Predict "accepted, same prompt": the next generation runs here while this step's
             # probes finish on the other core; it is dropped below if the prediction fails.
-            before = stream_state(self.generator)
+            before = self._stream_state()
             self._ahead = self._begin(prompt, begun.after)
             self._ahead.stream_before = before
         decision = self._finish(begun)
@@ -317,11 +318,27 @@ class GuardedGenerator:
             self.lookahead_misses += 1
             # Nothing has sampled since it was begun: the generator forgets the dropped sample
             # (a prompt clock, say, reads as it would have without lookahead).
-            restore_stream_state(self.generator, ahead.stream_before)
+            try:
+                restore_stream_state(self.generator, ahead.stream_before)
+            except Exception as exc:  # its state is unknown now: not trusted until reset()
+                self._distrust_generator(f"generator's restore_stream_state() raised {_describe(exc)}")
             if ahead.probe is not None and self.monitor is not None:
                 self.monitor.discard(ahead.probe)
             if self.screen_worker is not None:
                 self.screen_worker.discard(ahead.screen_job)
+
+    def _stream_state(self) -> Optional[tuple]:
+        """The generator's stream state (protocols.stream_state); a generator whose stream_state() raises is
+        not trusted until reset() (the state a dropped step would have to restore is unknown)."""
+        try:
+            return stream_state(self.generator)
+        except Exception as exc:
+            self._distrust_generator(f"generator's stream_state() raised {_describe(exc)}")
+            return None
+
+    def _distrust_generator(self, reason: str) -> None:
+        self._generator_ok = False
+        self._distrust = reason
 
     def _command(self, prompt, state: StreamState):
         """(awaiting, command): the fallback command runs while a rejected prompt is repeated."""
@@ -474,7 +491,8 @@ class GuardedGenerator:
         """Call the generator with this step's probe; seal the probe when it returns (read in _finish)."""
         monitor, state = self.monitor, begun.state
         if not self._generator_ok:
-            raise _Rejection(StageResult("generator", "error", reason="generator overran its budget earlier and is not trusted until reset()"))
+            why = self._distrust or "generator overran its budget earlier"
+            raise _Rejection(StageResult("generator", "error", reason=f"{why} and is not trusted until reset()"))
         history = state.history.tail(self.history_frames)
         seed = self.seed + state.step
         begun.probe = monitor.begin_step() if monitor is not None else None

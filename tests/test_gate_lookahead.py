@@ -227,3 +227,39 @@ def test_the_monitor_ends_sealed_steps_in_order_and_records_nothing_for_a_droppe
     finally:
         mon.close()
         ref.close()
+
+
+class FaultyState(ClockedToy):
+    """A clocked toy whose stream-state calls raise (``which``: "read" or "restore")."""
+
+    def __init__(self, *args, which="read", **kw):
+        super().__init__(*args, **kw)
+        self.which = which
+
+    def stream_state(self):
+        if self.which == "read":
+            raise RuntimeError("injected: stream_state")
+        return super().stream_state()
+
+    def restore_stream_state(self, state):
+        if self.which == "restore":
+            raise RuntimeError("injected: restore")
+        super().restore_stream_state(state)
+
+
+@pytest.mark.parametrize("which", ["read", "restore"])
+def test_a_generator_whose_stream_state_raises_fails_closed_until_reset(spec, parts, which):
+    dim = parts[1]["walk forward"].shape[0]
+    gen = FaultyState(spec, embedding_dim=dim, instability=2.0, which=which)
+    guarded = gate_with(spec, parts, concurrent(0.0 if which == "restore" else 1e9)).wrap(gen, seed=3, lookahead=True)
+    try:
+        decisions = [guarded.step("walk forward") for _ in range(4)]  # never raises
+        bad = [d for d in decisions if d.stage == "generator"]
+        assert bad and all(not d.accepted and d.fallback for d in bad), [(d.stage, d.reason) for d in decisions]
+        assert "stream_state" in bad[0].reason and "not trusted until reset()" in bad[0].reason
+        assert all(d.stage == "generator" for d in decisions[decisions.index(bad[0]):])
+        gen.which = None
+        guarded.reset()
+        assert guarded.step("walk forward").stage != "generator"
+    finally:
+        guarded.monitor.close()
