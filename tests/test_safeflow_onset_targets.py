@@ -168,3 +168,12 @@ def test_train_refuses_onset_actions_without_training_clips(tmp_path, capsys, mo
         train.main(["--out", str(tmp_path / "out"), "--motions", str(motions), "--onset-targets", "data",
                     "--onset-actions", "kick", "moonwalk"])
     assert exc.value.code == 2 and "moonwalk" in capsys.readouterr().err
+
+
+def test_no_onsets_to_change_leaves_the_pairs_as_they_are():
+    model = small_model().eval()
+    windows, drawn, cond, z0, z1, action, synthetic = _pairs(model)
+    for mode in ("data", "agree", "lead-agree"):
+        out = onset_pairs(mode, model, drawn, z0, z1, cond, action, windows, synthetic, log=lambda *_: None,
+                          actions={"crawl"})  # no crawl among them
+        assert out[0] is z0 and out[1] is z1 and out[2] is cond and out[3] is action

@@ -385,11 +385,14 @@ def onset_pairs(mode: str, model: SafeFlowModel, drawn: dict, z0, z1, cond: dict
     if actions is not None:
         mine = torch.from_numpy(np.isin(pair_action[where.numpy()], list(actions)))
         rows, where = rows[mine], where[mine]
+    if len(rows) == 0:
+        log("onset pairs: no synthetic onsets among the pairs to change")
+        return z0, z1, cond, pair_action
     data = data_latents(model, windows_n[rows])
     agree = onset_agreement(onset_motion(model, cond["hist"][where], z1[where]),
                             onset_motion(model, cond["hist"][where], data), share=share)
-    actions = pair_action[where.numpy()]
-    per = {a: f"{float(agree[torch.from_numpy(actions == a)].float().mean()):.0%}" for a in np.unique(actions)}
+    row_actions = pair_action[where.numpy()]
+    per = {a: f"{float(agree[torch.from_numpy(row_actions == a)].float().mean()):.0%}" for a in np.unique(row_actions)}
     log(f"onset pairs: {len(rows)} synthetic onsets among {len(z0)} pairs; the teacher moves along the data's "
         f"future in {float(agree.float().mean()):.0%} (" + ", ".join(f"{a} {x}" for a, x in sorted(per.items())) + ")")
     replace = torch.ones(len(rows), dtype=torch.bool) if mode == "data" else torch.zeros(len(rows), dtype=torch.bool)
