@@ -172,8 +172,7 @@ class GuardedGenerator:
         self.lookahead_misses = 0  # begun steps dropped (a rejection, another command, another state)
         self._embeddings: "OrderedDict[str, np.ndarray]" = OrderedDict()
         self._watchdog: Optional[GeneratorWatchdog] = None
-        self._generator_ok = True
-        self._distrust = ""  # why the generator is not trusted until reset() (when not _generator_ok)
+        self._distrust = ""  # why the generator is not trusted until reset(); "" while it is
         self.state = StreamState(history=self._checked_history(history))
         # The fallback command must be ready before the session starts (this also loads the encoder).
         self._embed(self.gate.fallback.prompt)
@@ -262,12 +261,12 @@ class GuardedGenerator:
 
     def reset(self, history: Optional[Segment] = None) -> None:
         """Start a new session: new history, this session's monitor reset, the generator trusted again."""
-        if not self._generator_ok and self.gate.instability is not None:
+        if self._distrust and self.gate.instability is not None:
             # An abandoned call may still be inside the old monitor: start from a fresh one.
             self.monitor = self.gate.instability.fresh()
         elif self.monitor is not None:
             self.monitor.reset()
-        self._generator_ok, self._distrust = True, ""
+        self._distrust = ""
         if self._ahead is not None and self.screen_worker is not None:
             self.screen_worker.discard(self._ahead.screen_job)
         self._ahead = None  # the monitor's reset abandons its probe
@@ -337,7 +336,6 @@ class GuardedGenerator:
             return None
 
     def _distrust_generator(self, reason: str) -> None:
-        self._generator_ok = False
         self._distrust = reason
 
     def _command(self, prompt, state: StreamState):
@@ -490,9 +488,8 @@ class GuardedGenerator:
     def _run_generator(self, embedding: np.ndarray, begun: _Begun) -> None:
         """Call the generator with this step's probe; seal the probe when it returns (read in _finish)."""
         monitor, state = self.monitor, begun.state
-        if not self._generator_ok:
-            why = self._distrust or "generator overran its budget earlier"
-            raise _Rejection(StageResult("generator", "error", reason=f"{why} and is not trusted until reset()"))
+        if self._distrust:
+            raise _Rejection(StageResult("generator", "error", reason=f"{self._distrust} and is not trusted until reset()"))
         history = state.history.tail(self.history_frames)
         seed = self.seed + state.step
         begun.probe = monitor.begin_step() if monitor is not None else None
@@ -501,7 +498,7 @@ class GuardedGenerator:
         try:
             segment = self._call_generator(history, embedding, hook, seed)
         except StageTimeoutError as exc:
-            self._generator_ok = False
+            self._distrust_generator("generator overran its budget earlier")
             raise _Rejection(StageResult("generator", "timeout", latency_ms=_ms(t0), reason=str(exc)))
         except Exception as exc:
             raise _Rejection(StageResult("generator", "error", latency_ms=_ms(t0), reason=f"generator raised {_describe(exc)}"))

@@ -454,9 +454,10 @@ def main(argv=None) -> int:
     clips = load_clips(args.motions or default_motions_dir(), kin)
     if args.mirror:
         clips = with_mirrored(clips)
-    factors = _boost_factors(args.distill_boost, {c.action for c in clips})  # before any training
-    action_cfg = _action_cfgs(args.action_cfg, {c.action for c in clips} | {"stand"})
-    unknown = sorted(set(args.onset_actions or ()) - {c.action for c in clips})
+    known_actions = {c.action for c in clips}
+    factors = _boost_factors(args.distill_boost, known_actions)  # before any training
+    action_cfg = _action_cfgs(args.action_cfg, known_actions | {"stand"})
+    unknown = sorted(set(args.onset_actions or ()) - known_actions)
     if unknown:
         print(f"error: --onset-actions: no training clips of {', '.join(unknown)}", file=sys.stderr)
         raise SystemExit(2)
